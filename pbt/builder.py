@@ -44,6 +44,14 @@ def env_dims(cfg: PoolConfig) -> EnvDims:
     return dims
 
 
+SampleKey = tuple[np.ndarray, np.ndarray]
+"""(slots [B], generations [B]) of a sampled batch: what a priority update needs."""
+
+
+def sample_key(batch: Batch | None) -> SampleKey | None:
+    return None if batch is None else (batch.indices, batch.generations)
+
+
 class PolicyBuffers:
     """A policy's SP buffer and (when it plays XP) its XP buffer: two `PrioritizedEpisodeReplay`s."""
 
@@ -90,11 +98,13 @@ class PolicyBuffers:
         xp = self.xp.sample(self.xp_batch) if self.xp is not None else None
         return sp, xp
 
-    def update_priorities(self, sp: Batch, sp_prio: np.ndarray, xp: Batch | None,
+    def update_priorities(self, sp: SampleKey, sp_prio: np.ndarray, xp: SampleKey | None,
                           xp_prio: np.ndarray | None) -> None:
-        self.sp.update_priorities(sp.indices, sp_prio, sp.generations)
+        """New priorities of sampled episodes, addressed by `sample_key(batch)` (slots and
+        generations only: the batch's arrays need not travel back to the replay)."""
+        self.sp.update_priorities(sp[0], sp_prio, sp[1])
         if xp is not None and self.xp is not None and xp_prio is not None:
-            self.xp.update_priorities(xp.indices, xp_prio, xp.generations)
+            self.xp.update_priorities(xp[0], xp_prio, xp[1])
 
     def counts(self) -> dict[str, int]:
         out = {"sp_added": self.sp.num_added, "sp_size": len(self.sp)}

@@ -37,7 +37,7 @@ from ray.exceptions import (
     RayTaskError,
 )
 
-from pbt.builder import EnvDims, PolicyBuffers, make_buffers, make_learner, make_worker
+from pbt.builder import EnvDims, PolicyBuffers, make_buffers, make_learner, make_worker, sample_key
 from pbt.core import Episode, EpisodeBatch, Match, RolloutStats, Snapshot, destinations, policy_name
 from pbt.evaluation import evaluation_report
 from pbt.pool_config import PoolConfig
@@ -147,8 +147,8 @@ class LearnerActor:
                 self.members.update(ray.get(self.store.newer_than.remote(
                     held, list(range(self.cfg.population.n_members)))))
             extras = self.learner.update(sp, xp, list(self.members.values()))
-            self.replay.update_priorities.remote(sp, extras.pop("sp_priorities"), xp,
-                                                 extras.pop("xp_priorities", None))
+            self.replay.update_priorities.remote(sample_key(sp), extras.pop("sp_priorities"),
+                                                 sample_key(xp), extras.pop("xp_priorities", None))
             sampled += len(sp.indices) + (len(xp.indices) if xp is not None else 0)
             if self.learner.num_updates % self.cfg.flow.publish_every == 0:
                 published = ray.get(self.store.put.remote(self.learner.snapshot()))

@@ -23,7 +23,15 @@ from typing import Any, Callable
 import torch
 import yaml
 
-from pbt.builder import EnvDims, PolicyBuffers, env_dims, make_buffers, make_learner, make_worker
+from pbt.builder import (
+    EnvDims,
+    PolicyBuffers,
+    env_dims,
+    make_buffers,
+    make_learner,
+    make_worker,
+    sample_key,
+)
 from pbt.checkpoint import CheckpointError, CheckpointWriter, latest_checkpoint, open_checkpoint
 from pbt.config import to_dict
 from pbt.core import Snapshot, policy_name
@@ -250,7 +258,8 @@ class SerialRunner(RunnerBase):
         members = list(self.store.get(range(self.n)).values())
         learner = self.learners[pid]
         extras = learner.update(sp, xp, members)
-        self.buffers[pid].update_priorities(sp, extras["sp_priorities"], xp, extras.get("xp_priorities"))
+        self.buffers[pid].update_priorities(sample_key(sp), extras["sp_priorities"], sample_key(xp),
+                                            extras.get("xp_priorities"))
         self.coord.record_update(pid, learner.num_updates, len(sp.indices) + (len(xp.indices) if xp else 0))
         self.metrics.on_update(pid, extras)
         if learner.num_updates % self.cfg.flow.publish_every == 0:
