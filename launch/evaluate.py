@@ -28,7 +28,7 @@ Writes, under ``--out``:
 - ``results.json``: per method its agents (checkpoint, role, network, SP
   stats, conditional action matrix), every pairing's stats, the XP matrix,
   and the SP / XP summary (`pbt.analysis.ScoreStats`: ``se`` over agents /
-  ordered pairs, as Table 1; ``se_games`` over all games);
+  unordered pairs of agents, both seat orders pooled; ``se_games`` over all games);
 - ``xp_<method>.png``: the XP matrix (row = seat 0, diagonal = SP);
 - ``actions_<method>_<agent>.png``: P(a_{t+1} | a_t) from the agent's SP
   games, full matrix and the Figure 5 quadrant (rows hints, columns
@@ -206,6 +206,15 @@ def load_method(name: str, paths: Sequence[str | Path], agents: str) -> Method:
             k = diff[0]
             raise EvaluateError(f"method {name!r}: {path0} and {p} were trained on different game "
                                 f"variants: env.{k} = {a[k]!r} vs {b[k]!r} (XP needs one variant)")
+    seen: dict[Path, str | Path] = {}
+    for (ckpt, _, _), p in zip(loaded, paths, strict=True):
+        run_dir = _run_dir_of(ckpt).resolve()
+        if run_dir in seen:
+            # two checkpoints of one training run are not independently trained agents:
+            # their "XP" would be (nearly) self-play
+            raise EvaluateError(f"method {name!r}: {seen[run_dir]} and {p} are checkpoints of the "
+                                f"same run ({run_dir}); XP needs independently trained runs")
+        seen[run_dir] = p
     runs = _unique([_run_dir_of(ckpt).name or str(ckpt) for ckpt, _, _ in loaded])
     out: list[Agent] = []
     for run, (_, _, agents_) in zip(runs, loaded, strict=True):
@@ -328,7 +337,7 @@ def method_report(m: Method, results: Mapping[tuple[int, int], PairResult], move
         agents_json.append({
             "index": i, "label": a.label, "run": a.run, "checkpoint": str(a.checkpoint),
             "policy_id": a.policy_id, "role": a.role, "net_cfg": to_dict(a.net_cfg),
-            "sp": analysis.score_stats(results, [(i, i)]).to_dict(),  # type: ignore[union-attr]
+            "sp": analysis.score_stats(results, [[(i, i)]]).to_dict(),  # type: ignore[union-attr]
             "action_matrix": analysis.json_matrix(cond),
             "action_counts": analysis.transition_counts(r.moves, num_moves).tolist(),
         })
@@ -337,7 +346,7 @@ def method_report(m: Method, results: Mapping[tuple[int, int], PairResult], move
         if i != j:
             pairs_json.append({"seats": [labels[i], labels[j]], "index": [i, j],
                                "same_run": m.agents[i].run == m.agents[j].run,
-                               **analysis.score_stats(results, [(i, j)]).to_dict()})  # type: ignore[union-attr]
+                               **analysis.score_stats(results, [[(i, j)]]).to_dict()})  # type: ignore[union-attr]
     return {
         "env": to_dict(m.env), "max_score": max_score, "move_names": move_names[:num_moves],
         "agents": agents_json, "xp_pairs": pairs_json,
@@ -351,8 +360,8 @@ def write_outputs(methods: Sequence[Method], results: Mapping[str, Mapping[tuple
     """Figures, table.csv and results.json under `out`; returns (table rows, results path)."""
     out.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {**args_json, "standard_errors": (
-        "se: std(unit means, ddof=1)/sqrt(units), units = agents (SP) or ordered pairs of different "
-        "agents (XP), as Table 1; se_games: std(all games, ddof=1)/sqrt(games)"), "methods": {}}
+        "se: std(unit means, ddof=1)/sqrt(units), units = agents (SP) or unordered pairs of different "
+        "agents, both seat orders pooled (XP); se_games: std(all games, ddof=1)/sqrt(games)"), "methods": {}}
     summaries = {}
     for m in methods:
         probe = HanabiVecEnv(dataclasses.replace(m.env, other_play=False), 1, seed=0)
@@ -464,8 +473,8 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
         pm = "+/-"
     print_fn("")
     print_fn(analysis.format_table(rows, pm=pm))
-    print_fn(f"({pm} one standard error over agents for SP, over ordered pairs of different agents "
-             f"for XP; {args.games} games each; bomb = lost the last life token)")
+    print_fn(f"({pm} one standard error over agents for SP, over unordered pairs of different "
+             f"agents (both seat orders) for XP; {args.games} games each; bomb = lost the last life token)")
     print_fn(f"wrote {out / 'table.csv'}, {path} and figures in {out} ({wall:.1f}s of games)")
     return {"rows": rows, "results": path}
 

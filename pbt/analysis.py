@@ -57,7 +57,8 @@ def xp_matrix(results: Mapping[Pair, PairResult], agents: Sequence[int]) -> np.n
 
 @dataclass
 class ScoreStats:
-    """Score statistics of a set of evaluation units (agents for SP, ordered pairs for XP).
+    """Score statistics of a set of evaluation units: agents for SP, unordered pairs of
+    different agents for XP (a pair's unit pools its games in both seat orders).
 
     ``mean``: mean over units of each unit's mean score (every unit plays the
     same number of games, so this is also the mean over all games).
@@ -70,11 +71,14 @@ class ScoreStats:
     [0, 25] has a per-game variance of at most mu (25 - mu) (Bhatia-Davis), so
     XP 23.65 over 20 pairs of >= 1000 games (Figure 5 uses 1000) has a per-game
     SE of at most sqrt(23.65 * 1.35 / 20000) = 0.040, below the reported 0.06
-    (pool BR: at most 0.051 over 12 pairs, reported 0.07). For XP the units are
-    the K(K-1) ordered pairs, treated as independent (they are not: each agent
-    appears in 2(K-1) of them and the two seat orders of a pair are
-    correlated), so it understates the between-agent uncertainty; it is the
-    conventional number and the one comparable with the paper.
+    (pool BR: at most 0.051 over 12 pairs, reported 0.07). For XP a unit is an
+    unordered pair {a, b}, not each seat order: (a, b) and (b, a) are the same two
+    agents, and counting them as two units would, with two agents, make the SE
+    measure nothing but seat-order asymmetry. The K(K-1)/2 pairs still share
+    agents (each agent is in K-1 of them), so the SE understates the
+    between-agent uncertainty; with two agents it is NaN (one pair). The paper
+    does not say which units its XP SE uses; with seat orders as units ours
+    would be smaller by about sqrt(2).
 
     ``se_games``: standard error over all games pooled, ``std(all scores,
     ddof=1) / sqrt(n_games)``: the uncertainty from the finite number of
@@ -97,17 +101,21 @@ class ScoreStats:
         return {k: _json_float(v) for k, v in asdict(self).items()}
 
 
-def score_stats(results: Mapping[Pair, PairResult], pairs: Sequence[Pair]) -> ScoreStats | None:
-    """`ScoreStats` over the ordered `pairs` (each a unit); None when `pairs` is empty."""
-    if not pairs:
+def score_stats(results: Mapping[Pair, PairResult], units: Sequence[Sequence[Pair]]
+                ) -> ScoreStats | None:
+    """`ScoreStats` over `units`, each a list of pairings whose games pool into one unit
+    (an agent's SP pairing, or both seat orders of two agents); None when there are none."""
+    if not units:
         return None
+    pairs = [p for unit in units for p in unit]
     missing = [p for p in pairs if p not in results]
     if missing:
         raise KeyError(f"score_stats: pairs {missing[:4]} have no results")
-    scores = [np.asarray(results[p].scores, dtype=np.float64) for p in pairs]  # each [G]
+    scores = [np.concatenate([np.asarray(results[p].scores, dtype=np.float64) for p in unit])
+              for unit in units]                                                # each [G * |unit|]
     means = np.array([s.mean() for s in scores])                                # [U]
-    pooled = np.concatenate(scores)                                             # [U * G]
-    n = len(pairs)
+    pooled = np.concatenate(scores)                                             # [sum of games]
+    n = len(units)
     se = float(means.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
     se_games = float(pooled.std(ddof=1) / math.sqrt(len(pooled))) if len(pooled) > 1 else float("nan")
     bombed = [results[p].bombed for p in pairs]
@@ -127,14 +135,22 @@ def xp_pairs(agents: Sequence[int]) -> list[Pair]:
     return [(a, b) for a in agents for b in agents if a != b]
 
 
+def xp_units(agents: Sequence[int]) -> list[list[Pair]]:
+    """One XP unit per unordered pair of different agents: [(a, b), (b, a)]."""
+    return [[(a, b), (b, a)] for i, a in enumerate(agents) for b in agents[i + 1:]]
+
+
 def method_summary(results: Mapping[Pair, PairResult], agents: Sequence[int]
                    ) -> dict[str, ScoreStats | None]:
-    """{"sp": stats over agents' SP games, "xp": stats over ordered pairs of different agents}.
+    """{"sp": stats over agents' SP games, "xp": stats over unordered pairs of different
+    agents, both seat orders each}.
 
     XP is None with a single agent (zero-shot coordination needs two
     independently trained agents of the method).
     """
-    return {"sp": score_stats(results, sp_pairs(agents)), "xp": score_stats(results, xp_pairs(agents))}
+    agents = list(agents)
+    return {"sp": score_stats(results, [[p] for p in sp_pairs(agents)]),
+            "xp": score_stats(results, xp_units(agents))}
 
 
 _STAT_FIELDS = ("mean", "se", "se_games", "bomb_rate", "perfect_rate", "n_units", "n_games")
@@ -143,7 +159,7 @@ _STAT_FIELDS = ("mean", "se", "se_games", "bomb_rate", "perfect_rate", "n_units"
 def table_rows(summaries: Mapping[str, Mapping[str, ScoreStats | None]]) -> list[dict[str, Any]]:
     """One flat row per method (CSV columns): method, sp_mean, sp_se, sp_se_games,
     sp_bomb_rate, sp_perfect_rate, sp_n_units (agents), sp_n_games, and the same with
-    ``xp_`` (units: ordered pairs). Missing values (XP of a single agent) are None."""
+    ``xp_`` (units: unordered pairs). Missing values (XP of a single agent) are None."""
     rows = []
     for method, summary in summaries.items():
         row: dict[str, Any] = {"method": method}

@@ -9,19 +9,22 @@ survive goes through here; this module itself imports no ray.
 Layout under ``root = <logdir>/checkpoints``::
 
     LATEST                      one line: the name of the newest complete checkpoint
-    ckpt-<tag>/manifest.json    format version, config, meta (counters), per-file size + sha256
+    ckpt-<tag>/manifest.json    format version, seq, config, meta (counters), per-file size + sha256
     ckpt-<tag>/<name>.pt        one file per `save_state` (torch.save, loads with weights_only)
     ckpt-<tag>/<name>           one file per `save_file` (written by the component itself)
+    ckpt-<tag>+<seq>/           a newer checkpoint of a tag that already existed
     .staging-<tag>-<pid>-<rand> a checkpoint being written (hidden, never read)
     .trash-...                  a directory being deleted (hidden, never read)
 
 Why it survives a crash at any instant: files are written into a hidden
-staging directory, fsynced, and only then renamed to ``ckpt-<tag>`` (a rename
-is atomic), after which ``LATEST`` is replaced atomically (temp file +
-``os.replace``). Old checkpoints are renamed to ``.trash-*`` before deletion,
-so every ``ckpt-*`` directory is always complete. If ``LATEST`` is ever
-missing or names a directory that is gone, `latest_checkpoint` falls back to
-the complete checkpoint with the highest sequence number.
+staging directory, fsynced, the manifest last, and only then renamed to
+``ckpt-<tag>`` (a rename is atomic), after which ``LATEST`` is replaced
+atomically (temp file + ``os.replace``). Old checkpoints, including one that a
+new checkpoint of the same tag supersedes, are renamed to ``.trash-*`` and
+deleted only after the new one is published, so every ``ckpt-*`` directory is
+always complete and one always exists once the first commit is done.
+`latest_checkpoint` returns the complete checkpoint with the highest sequence
+number (what ``LATEST`` names, unless a kill came between the two renames).
 
 Why it is safe to load: every state file is read with
 ``torch.load(weights_only=True)``, which unpickles only tensors and plain
@@ -70,6 +73,8 @@ LATEST = "LATEST"
 CKPT_PREFIX = "ckpt-"
 STAGING_PREFIX = ".staging-"
 TRASH_PREFIX = ".trash-"
+# `ckpt-<tag>+<seq>`: a second checkpoint of an existing tag (not a tag character)
+SAME_TAG_SEP = "+"
 LATEST_TMP_PREFIX = ".LATEST.tmp-"
 
 # The key that marks an encoded numpy value inside a saved state. A user dict
@@ -290,17 +295,10 @@ def latest_checkpoint(root_or_run_dir: str | Path) -> Path | None:
     if (path / MANIFEST).is_file():
         return path
     root = _root_of(path)
-    latest_file = root / LATEST
-    try:
-        name = latest_file.read_text().strip() if latest_file.is_file() else ""
-    except (OSError, UnicodeDecodeError):
-        name = ""
-    if name:
-        if (name.startswith(CKPT_PREFIX) and "/" not in name
-                and (root / name / MANIFEST).is_file()):
-            return root / name
-    # LATEST missing or stale (deleted by hand, or a crash between replacing a
-    # same-tag checkpoint and rewriting LATEST): the highest seq is the newest.
+    # Not LATEST: every ckpt-* with a manifest is complete (the manifest is written
+    # last, after every file is fsynced), and a kill between the rename of a new
+    # checkpoint and the rewrite of LATEST leaves LATEST one behind. The highest seq
+    # is the newest; LATEST names the same directory for people and other tools.
     complete = _complete_checkpoints(root)
     return complete[-1][1] if complete else None
 
@@ -380,7 +378,8 @@ class StagedCheckpoint:
                                   f"regular file {target}")
 
     def commit(self, config: dict[str, Any] | Any, meta: dict[str, Any]) -> Path:
-        """Publish the checkpoint; returns its final directory ``root/ckpt-<tag>``.
+        """Publish the checkpoint; returns its final directory ``root/ckpt-<tag>``
+        (``root/ckpt-<tag>+<seq>`` when the tag already exists).
 
         `config`: the run's config as plain data (`pbt.config.to_dict`) or the
         config dataclass; `meta`: JSON data such as counters, returned exactly
@@ -427,18 +426,16 @@ class StagedCheckpoint:
                 _fsync_dir(sub)
             _fsync_dir(self.path)
             final = root / f"{CKPT_PREFIX}{self.tag}"
-            replaced = None
-            if final.exists():
-                # Same tag again (a run resumed from an older checkpoint): move
-                # the old one aside first; a directory cannot be renamed over.
-                replaced = root / f"{TRASH_PREFIX}{final.name}-{secrets.token_hex(4)}"
-                os.rename(final, replaced)
-            try:
-                os.rename(self.path, final)
-            except BaseException:
-                if replaced is not None:
-                    os.rename(replaced, final)  # put the previous one back
-                raise
+            # The same tag again (a run resumed from an older checkpoint reaches a step it
+            # saved before): publish under a fresh name and delete the old one only after
+            # LATEST names the new one, so a kill at any instant leaves a complete checkpoint.
+            superseded = [p for p in root.iterdir() if p.is_dir() and (
+                p.name == final.name or p.name.startswith(final.name + SAME_TAG_SEP))]
+            if superseded:
+                final = root / f"{final.name}{SAME_TAG_SEP}{manifest['seq']}"
+                if final.exists():  # an uncommitted leftover cannot carry this seq
+                    final = root / f"{final.name}-{secrets.token_hex(4)}"
+            os.rename(self.path, final)
         except BaseException:
             self.abort()
             raise
@@ -447,8 +444,8 @@ class StagedCheckpoint:
         self._state = "committed"
         _fsync_dir(root)
         self.writer._publish(final)
-        if replaced is not None:
-            shutil.rmtree(replaced, ignore_errors=True)
+        for old in superseded:
+            self.writer._delete(old)
         self.writer._prune(keep_also=final)
         return final
 
@@ -510,7 +507,7 @@ class CheckpointWriter:
         """Start checkpoint ``ckpt-<tag>`` in a hidden staging directory under root.
 
         `tag`: letters, digits, '_', '-', '.' (not leading), e.g. ``step000001200``.
-        A tag that already exists is replaced at commit.
+        A tag that already exists is superseded at commit (see the module docstring).
         """
         if not isinstance(tag, str) or not _TAG.fullmatch(tag):
             raise ValueError(f"tag: expected letters, digits, '_', '-', '.' (not leading), "
@@ -533,13 +530,16 @@ class CheckpointWriter:
         complete = _complete_checkpoints(self.root)
         doomed = [p for _, p in complete[:-self.keep] if p != keep_also]
         for old in doomed:
-            # Rename first so no ckpt-* directory is ever half deleted.
-            trash = self.root / f"{TRASH_PREFIX}{old.name}-{secrets.token_hex(4)}"
-            try:
-                os.rename(old, trash)
-            except OSError:
-                continue
-            shutil.rmtree(trash, ignore_errors=True)
+            self._delete(old)
+
+    def _delete(self, ckpt: Path) -> None:
+        # Rename first so no ckpt-* directory is ever half deleted.
+        trash = self.root / f"{TRASH_PREFIX}{ckpt.name}-{secrets.token_hex(4)}"
+        try:
+            os.rename(ckpt, trash)
+        except OSError:
+            return
+        shutil.rmtree(trash, ignore_errors=True)
 
     def checkpoints(self) -> list[Path]:
         """Complete checkpoints under root, oldest first."""

@@ -85,7 +85,9 @@ class ReplayActor:
         return self.buffers.counts()
 
     def sample(self):
-        return self.buffers.sample()
+        """(SP batch, XP batch or None), or None while a buffer holds fewer episodes than a
+        batch (a rebuilt or restored replay that the coordinator's counts run ahead of)."""
+        return self.buffers.sample() if self.buffers.can_sample() else None
 
     def update_priorities(self, sp, sp_prio, xp, xp_prio) -> None:
         self.buffers.update_priorities(sp, sp_prio, xp, xp_prio)
@@ -121,6 +123,10 @@ class LearnerActor:
         self.members: dict[int, Snapshot] = {}
         self.needs_members = self.learner.trajedi_on or (
             policy_id < cfg.population.n_members and cfg.learner.trajedi.monitor)
+        # published version = updates + offset: a learner rebuilt from a checkpoint is behind
+        # the versions its dead predecessor published, and versions must keep increasing (the
+        # store, the workers and the peers' caches key on them; staleness subtracts them)
+        self.version_offset = 0
 
     def num_updates(self) -> int:
         return self.learner.num_updates
@@ -131,8 +137,16 @@ class LearnerActor:
     def pid(self) -> int:
         return os.getpid()
 
+    def set_version_floor(self, version: int) -> None:
+        """Publish versions >= `version` from now on."""
+        self.version_offset = max(0, int(version) - self.learner.num_updates)
+
+    def _snapshot(self) -> Snapshot:
+        snap = self.learner.snapshot()
+        return dataclasses.replace(snap, version=snap.version + self.version_offset)
+
     def publish(self) -> int:
-        return ray.get(self.store.put.remote(self.learner.snapshot()))
+        return ray.get(self.store.put.remote(self._snapshot()))
 
     def train(self, num_updates: int) -> dict[str, Any]:
         """Run up to `num_updates` updates; returns the last extras and the counts."""
@@ -141,7 +155,10 @@ class LearnerActor:
         published = -1
         t0 = time.perf_counter()
         for _ in range(num_updates):
-            sp, xp = ray.get(self.replay.sample.remote())
+            batches = ray.get(self.replay.sample.remote())
+            if batches is None:  # not enough episodes stored yet; the driver asks again later
+                break
+            sp, xp = batches
             if self.needs_members:
                 held = {p: s.version for p, s in self.members.items()}
                 self.members.update(ray.get(self.store.newer_than.remote(
@@ -151,7 +168,7 @@ class LearnerActor:
                                                  sample_key(xp), extras.pop("xp_priorities", None))
             sampled += len(sp.indices) + (len(xp.indices) if xp is not None else 0)
             if self.learner.num_updates % self.cfg.flow.publish_every == 0:
-                published = ray.get(self.store.put.remote(self.learner.snapshot()))
+                published = ray.get(self.store.put.remote(self._snapshot()))
         scalars = {k: v for k, v in extras.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
         return {"num_updates": self.learner.num_updates, "sampled": sampled, "published": published,
                 "extras": scalars, "seconds": time.perf_counter() - t0}
@@ -216,7 +233,13 @@ class RolloutActor:
             return RolloutStats.collect(self.worker_id, 0, 0.0, [], self.worker.versions)
         refs, stats = self._pending
         self._pending = None
-        ray.get(refs)
+        try:
+            ray.get(refs)
+        except RayActorError:
+            # a replay died with some of these episodes: none of the call's episodes is
+            # reported, so the coordinator never counts one that is not in a buffer (the
+            # driver rebuilds the replay and sends this worker the new handle)
+            return RolloutStats.collect(self.worker_id, 0, 0.0, [], self.worker.versions)
         return stats
 
 
@@ -246,6 +269,7 @@ class RayRunner(RunnerBase):
                  log: Callable[[str], None] | None = None, address: str | None = None):
         super().__init__(cfg, logdir, resume, log)
         self._started_ray = False
+        self._replays_rebuilt_at = -math.inf  # when a replay actor was last rebuilt (monotonic)
         address = address or cfg.ray.address
         need_cpus = (cfg.rollout.num_workers * cfg.ray.worker_num_cpus
                      + len(self.policy_ids) * cfg.ray.learner_num_cpus)
@@ -331,6 +355,10 @@ class RayRunner(RunnerBase):
         return dict(zip(self.replays, ray.get([a.state_dict.remote() for a in self.replays.values()]),
                         strict=True))
 
+    def buffer_counts(self) -> dict[int, dict[str, int]]:
+        return dict(zip(self.replays, ray.get([a.counts.remote() for a in self.replays.values()],
+                                              timeout=self.cfg.ray.call_timeout_s), strict=True))
+
     def store_state(self) -> dict[str, Any]:
         return ray.get(self.store.state_dict.remote())
 
@@ -340,6 +368,9 @@ class RayRunner(RunnerBase):
             calls += [self.replays[p].load_state_dict.remote(s) for p, s in buffers.items()]
         calls.append(self.store.load_state_dict.remote(store))
         ray.get(calls)
+        # a learner rebuilt in an earlier session published past its update count
+        held = ray.get(self.store.versions.remote())
+        ray.get([a.set_version_floor.remote(held.get(p, -1)) for p, a in self.learners.items()])
 
     def log_scalars(self, step: int, scalars: dict[str, float]) -> None:
         self.logger.scalars.remote(step, scalars)
@@ -390,19 +421,17 @@ class RayRunner(RunnerBase):
     def _handle(self, ref, call: _Call) -> None:
         try:
             result = ray.get(ref)
-        except (RayActorError, ActorDiedError) as err:
-            self._actor_died(call, err)
+        except (RayActorError, RayTaskError) as err:
+            # A call that failed because ANOTHER actor died (a replay it wrote to or sampled
+            # from) raises an error that is both a RayTaskError and an ActorDiedError; only
+            # a bare actor error means the called actor itself is gone.
+            if isinstance(err, RayTaskError):
+                if not isinstance(err, RayActorError) and not isinstance(err.cause, RayActorError):
+                    raise
+                self._dependency_died(call, err)
+            else:
+                self._actor_died(call, err)
             return
-        except RayTaskError as err:
-            if isinstance(err.cause, RayActorError):  # an actor the call used (a replay) is gone
-                who = (f"rollout worker {call.index}" if call.role == "worker" else
-                       f"learner {policy_name(call.index, self.n)}" if call.role == "learner" else "evaluation")
-                self.log(f"{who}: call failed because an actor it used died ({type(err.cause).__name__})")
-                if call.role == "learner":
-                    self._undo_samples(call)
-                self._rebuild_dead_replays()
-                return
-            raise
         if call.role == "worker":
             stats: RolloutStats = result
             self.coord.record_rollout(stats)
@@ -418,6 +447,23 @@ class RayRunner(RunnerBase):
             self.metrics.on_update(pid, result["extras"])
         elif call.role == "eval":
             self.on_eval(*result)
+
+    def _dependency_died(self, call: _Call, err: Exception) -> None:
+        who = (f"rollout worker {call.index}" if call.role == "worker" else
+               f"learner {policy_name(call.index, self.n)}" if call.role == "learner" else "evaluation")
+        self.log(f"{who}: call failed because an actor it used died ({type(err).__name__})")
+        if call.role == "learner":
+            self._undo_samples(call)
+        if not self._rebuild_dead_replays() and call.started > self._replays_rebuilt_at:
+            # no replay is dead now, and none was rebuilt since the call went out
+            try:
+                ray.get(self.store.versions.remote(), timeout=self.cfg.ray.call_timeout_s)
+            except (RayActorError, GetTimeoutError) as store_err:
+                raise RuntimeError("the snapshot store actor died; it holds every policy's weights "
+                                   "and cannot be rebuilt mid-run: resume from the last checkpoint "
+                                   "(--resume)") from store_err
+            raise RuntimeError(f"{who}: a call failed on a dead actor, but the replays and the "
+                               f"snapshot store are alive: {err}") from err
 
     def _undo_samples(self, call: _Call) -> None:
         spb, xpb = self.coord.batch_sizes(call.index)
@@ -478,17 +524,37 @@ class RayRunner(RunnerBase):
             src = f"checkpoint {reader.path.name}"
         else:
             src = "scratch (no checkpoint yet)"
-        self.coord.updates[pid] = ray.get(actor.num_updates.remote())
-        self.coord.record_publish(pid, ray.get(actor.publish.remote()))
+        self.coord.updates[pid] = ray.get(actor.num_updates.remote(), timeout=self.cfg.ray.call_timeout_s)
+        held = ray.get(self.store.versions.remote(), timeout=self.cfg.ray.call_timeout_s).get(pid, -1)
+        ray.get(actor.set_version_floor.remote(held + 1), timeout=self.cfg.ray.call_timeout_s)
+        self.coord.record_publish(pid, ray.get(actor.publish.remote(), timeout=self.cfg.ray.call_timeout_s))
         self.log(f"learner {name} died ({reason}); rebuilt from {src} at update {self.coord.updates[pid]}")
 
-    def _rebuild_dead_replays(self) -> None:
-        """Ping every replay actor; rebuild the dead ones (from the last checkpoint)."""
+    def _rebuild_dead_replays(self) -> list[int]:
+        """Ping every replay actor; rebuild the dead ones (from the last checkpoint). Returns
+        the policy ids whose replay was rebuilt."""
+        dead = []
         for pid, actor in list(self.replays.items()):
             try:
                 ray.get(actor.counts.remote(), timeout=self.cfg.ray.call_timeout_s)
             except (RayActorError, GetTimeoutError):
-                self._rebuild_replay(pid)
+                dead.append(pid)
+        for pid in dead:
+            self._rebuild_replay(pid)
+        return dead
+
+    def _rebuild_dead_learners(self) -> list[int]:
+        """Ping every learner (idle ones too: a BR waiting for staleness may have died unseen);
+        rebuild the dead ones from the last checkpoint."""
+        dead = []
+        for pid, actor in list(self.learners.items()):
+            try:
+                ray.get(actor.num_updates.remote(), timeout=self.cfg.ray.call_timeout_s)
+            except (RayActorError, GetTimeoutError):
+                dead.append(pid)
+        for pid in dead:
+            self._rebuild_learner(pid, reason="found dead")
+        return dead
 
     def _rebuild_replay(self, pid: int) -> None:
         from replay.checkpoint import load_state
@@ -500,16 +566,19 @@ class RayRunner(RunnerBase):
         except Exception:  # noqa: BLE001 - already dead is fine
             pass
         self.replays[pid] = actor = self._new_replay(pid)
+        self._replays_rebuilt_at = time.monotonic()
         reader = self._checkpoint_reader()
         if reader is not None and reader.meta.get("replay_saved"):
             ray.get(actor.load_state_dict.remote(load_state(reader.file(f"replay_{pid}.npz"))))
             src = f"checkpoint {reader.path.name}"
         else:
             src = "empty"
-        self.coord.restart_buffers([pid])  # warm up again before the learner samples
+        # warm up again from what the new replay holds before the learner samples
+        self.coord.set_stored({pid: ray.get(actor.counts.remote(), timeout=self.cfg.ray.call_timeout_s)})
         # the learner and the workers keep running; they get the new handle
         ray.get([self.learners[pid].set_replay.remote(actor)]
-                + [w.set_replays.remote(self.replays) for w in self.workers.values()])
+                + [w.set_replays.remote(self.replays) for w in self.workers.values()],
+                timeout=self.cfg.ray.call_timeout_s)
         self.log(f"replay of {name} died; rebuilt from {src}")
 
     def _check_timeouts(self) -> None:
@@ -550,6 +619,10 @@ class RayRunner(RunnerBase):
 
     def checkpoint(self, final: bool = False) -> Path:
         self._drain()
+        # every component's state is gathered next: a replay or an idle learner that died
+        # since it was last used is rebuilt first instead of failing the checkpoint
+        self._rebuild_dead_replays()
+        self._rebuild_dead_learners()
         return super().checkpoint(final)
 
     def _start_eval(self) -> None:

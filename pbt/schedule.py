@@ -150,7 +150,8 @@ class Coordinator:
         self.episodes_by_worker: dict[int, int] = {}
         self.xp_partners_of_br: dict[int, int] = {i: 0 for i in range(pop.n_members)}
         self.blocked: dict[int, str] = {}
-        # insertions before the buffers were last emptied (resume without saved replay)
+        # inserts counted but not in the buffers (emptied by a resume without saved replay, or
+        # a replay rebuilt): warm-up needs `warmup_episodes` beyond these (see `set_stored`)
         self.warm_offset: dict[tuple[int, EpisodeKind], int] = {}
 
     # ----------------------------------------------------------------- matches
@@ -191,11 +192,15 @@ class Coordinator:
                 self.xp_member_version[m] = max(self.xp_member_version[m], int(versions[members == m].max()))
                 self.xp_partners_of_br[m] += int((members == m).sum())
 
-    def restart_buffers(self, policy_ids: list[int] | None = None) -> None:
-        """The buffers of `policy_ids` (default: all) restarted empty: warm them up again."""
-        for (pid, kind), n in self.inserted.items():
-            if policy_ids is None or pid in policy_ids:
-                self.warm_offset[(pid, kind)] = n
+    def set_stored(self, counts: dict[int, dict[str, int]]) -> None:
+        """What the buffers of some policies hold now (`PolicyBuffers.counts()` per policy id),
+        after they were restored or rebuilt: warm-up counts from these sizes, not from every
+        insert the run has seen (the buffers may have restarted empty, or lost the inserts of
+        calls still in flight when a replay died)."""
+        for pid, c in counts.items():
+            for kind in ("sp", "xp"):
+                if f"{kind}_size" in c:
+                    self.warm_offset[(pid, kind)] = self.inserted.get((pid, kind), 0) - int(c[f"{kind}_size"])
 
     def record_update(self, pid: int, num_updates: int, sampled: int) -> None:
         self.updates[pid] = num_updates

@@ -154,4 +154,20 @@ class SumTree:
         tree = np.asarray(state["tree"], dtype=np.float64)
         if tree.shape != self.tree.shape:
             raise ValueError(f"SumTree.load_state_dict: tree shape {tree.shape} != {self.tree.shape}")
-        self.tree = tree.copy()
+        leaves = tree[self._leaf0:]
+        if not (np.all(np.isfinite(leaves)) and np.all(leaves >= 0)
+                and np.all(leaves[self.capacity:] == 0)):
+            raise ValueError("SumTree.load_state_dict: leaves must be finite and >= 0, and 0 past capacity")
+        # The tree is a pure function of its leaves (module docstring), so a valid state's
+        # internal nodes are reproduced bit for bit; anything else would bias `find`.
+        rebuilt = np.zeros_like(tree)
+        rebuilt[self._leaf0:] = leaves
+        lo = self._leaf0
+        while lo > 1:
+            lo >>= 1
+            rebuilt[lo:2 * lo] = rebuilt[2 * lo:4 * lo:2] + rebuilt[2 * lo + 1:4 * lo:2]
+        if not np.array_equal(rebuilt[1:], tree[1:]):
+            bad = int(np.flatnonzero(rebuilt[1:] != tree[1:])[0]) + 1
+            raise ValueError(f"SumTree.load_state_dict: node {bad} is {tree[bad]!r}, not the sum "
+                             f"{rebuilt[bad]!r} of its children (corrupted state)")
+        self.tree = rebuilt

@@ -321,7 +321,43 @@ def test_same_tag_is_replaced_and_becomes_latest(tmp_path):
     write(tmp_path, "a", {"s": {"v": 3}})  # resumed from an older checkpoint, same step again
     reader = open_checkpoint(tmp_path)
     assert reader.tag == "a" and reader.load_state("s") == {"v": 3} and reader.seq == 3
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "ckpt-a", "ckpt-b"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "ckpt-a+3", "ckpt-b"]
+    write(tmp_path, "a", {"s": {"v": 4}})
+    assert open_checkpoint(tmp_path).load_state("s") == {"v": 4}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "ckpt-a+4", "ckpt-b"]
+
+
+_KILL_IN_COMMIT = """
+import os, sys
+import pbt.checkpoint as ck
+point = sys.argv[2]
+if point == "before_publish":
+    ck.CheckpointWriter._publish = lambda self, final: os._exit(9)
+else:  # after LATEST names the new one, before the superseded one is deleted
+    ck.CheckpointWriter._delete = lambda self, old: os._exit(9)
+stage = ck.CheckpointWriter(sys.argv[1], keep=1).begin("a")
+stage.save_state("s", {"v": 2})
+stage.commit(config={"x": 1}, meta={})
+"""
+
+
+@pytest.mark.parametrize("point", ["before_publish", "before_delete"])
+def test_kill_while_superseding_a_tag_never_loses_a_checkpoint(tmp_path, point):
+    """keep=1 and the same tag again: a kill at either step of the commit leaves a complete
+    checkpoint, and the newest complete one is what the next reader and writer see."""
+    write(tmp_path, "a", {"s": {"v": 1}}, keep=1)
+    proc = subprocess.run([sys.executable, "-c", _KILL_IN_COMMIT, str(tmp_path), point],
+                          cwd=Path(__file__).parents[1])
+    assert proc.returncode == 9
+    names = sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".LATEST"))
+    assert names == ["LATEST", "ckpt-a", "ckpt-a+2"]
+    assert (tmp_path / "LATEST").read_text().strip() == (
+        "ckpt-a" if point == "before_publish" else "ckpt-a+2")
+    assert open_checkpoint(tmp_path).load_state("s") == {"v": 2}  # the newer, complete one
+    CheckpointWriter(tmp_path, keep=1)  # the resumed driver's writer: cleans, loses nothing
+    assert open_checkpoint(tmp_path).load_state("s") == {"v": 2}
+    write(tmp_path, "b", {"s": {"v": 3}}, keep=1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "ckpt-b"]
 
 
 # --------------------------------------------------------------------------- corruption

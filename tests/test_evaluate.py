@@ -174,12 +174,14 @@ def test_xp_matrix_mean_and_standard_errors_against_numpy(played):
     s = analysis.method_summary(res, agents)
     sp_means = np.array([refs[(a, a)][0].mean() for a in agents])
     xp = [(a, b) for a in agents for b in agents if a != b]
-    xp_means = np.array([refs[p][0].mean() for p in xp])
-    assert s["sp"].n_units == 4 and s["xp"].n_units == 12 and s["xp"].n_games == 12 * GAMES
+    # an XP unit is two agents, both seat orders: 6 unordered pairs of 4 agents
+    xp_means = np.array([(refs[(a, b)][0].mean() + refs[(b, a)][0].mean()) / 2
+                         for a in agents for b in agents if a < b])
+    assert s["sp"].n_units == 4 and s["xp"].n_units == 6 and s["xp"].n_games == 12 * GAMES
     assert s["sp"].mean == pytest.approx(sp_means.mean())
     assert s["sp"].se == pytest.approx(np.std(sp_means, ddof=1) / 2)
     assert s["xp"].mean == pytest.approx(m[~np.eye(4, dtype=bool)].mean())
-    assert s["xp"].se == pytest.approx(np.std(xp_means, ddof=1) / math.sqrt(12))
+    assert s["xp"].se == pytest.approx(np.std(xp_means, ddof=1) / math.sqrt(6))
     pooled = np.concatenate([refs[p][0] for p in xp])
     assert s["xp"].se_games == pytest.approx(np.std(pooled, ddof=1) / math.sqrt(len(pooled)))
     assert s["xp"].bomb_rate == pytest.approx(np.concatenate([refs[p][1] for p in xp]).mean())
@@ -187,6 +189,10 @@ def test_xp_matrix_mean_and_standard_errors_against_numpy(played):
     # a single agent has no XP; its SP SE over agents is undefined
     one = analysis.method_summary(res, [2])
     assert one["xp"] is None and math.isnan(one["sp"].se)
+    # two agents are one pair: no between-pair spread, whatever the seat orders' scores
+    two = analysis.method_summary(res, [0, 1])
+    assert two["xp"].n_units == 1 and math.isnan(two["xp"].se)
+    assert two["xp"].mean == pytest.approx((m[0, 1] + m[1, 0]) / 2)
     missing = analysis.xp_matrix({(0, 0): res[(0, 0)]}, [0, 1])
     assert np.isnan(missing[0, 1]) and np.isnan(missing[1, 1]) and missing[0, 0] == m[0, 0]
 
@@ -377,7 +383,7 @@ def test_cli_end_to_end(runs, tmp_path, capsys):
                                [[ref[(i, j)].mean() for j in (0, 1)] for i in (0, 1)])
     xp_means = [ref[(0, 1)].mean(), ref[(1, 0)].mean()]
     assert pool["summary"]["xp"]["mean"] == pytest.approx(np.mean(xp_means))
-    assert pool["summary"]["xp"]["se"] == pytest.approx(np.std(xp_means, ddof=1) / math.sqrt(2))
+    assert pool["summary"]["xp"]["se"] is None  # two BRs are one pair: NaN, written as null
     indep = report["methods"]["indep"]
     assert [a["label"] for a in indep["agents"]] == ["indep/member0", "indep/member1"]
     assert indep["xp_pairs"][0]["same_run"] is True
@@ -389,7 +395,7 @@ def test_cli_end_to_end(runs, tmp_path, capsys):
         rows = list(csv.DictReader(fh))
     assert [r["method"] for r in rows] == ["pool", "indep"]
     assert float(rows[0]["xp_mean"]) == pytest.approx(np.mean(xp_means))
-    assert int(rows[0]["xp_n_units"]) == 2 and int(rows[1]["sp_n_games"]) == 24
+    assert int(rows[0]["xp_n_units"]) == 1 and int(rows[1]["sp_n_games"]) == 24
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert pngs == ["actions_indep_indep_member0.png", "actions_indep_indep_member1.png",
                     "actions_pool_pool_a_br.png", "actions_pool_pool_b_br.png",
@@ -435,6 +441,11 @@ def test_bad_inputs(runs, tmp_path, capsys):
     # Other-Play is a training device, not a variant: no complaint
     op_off = write_run(tmp_path / "op_off", train_br=True, env={"other_play": False})
     assert evaluate.load_method("m", [runs["pool_a"], op_off], "auto").agents[1].label == "op_off/br"
+    # one run twice, or a run and one of its own checkpoints: not two trained agents
+    ckpt_a = next((runs["pool_a"] / "checkpoints").glob("ckpt-*"))
+    for dup in (runs["pool_a"], ckpt_a):
+        msg = _fails(["--method", "m", str(runs["pool_a"]), str(dup)], capsys)
+        assert "checkpoints of the same run" in msg and "independently trained" in msg
     with pytest.raises(SystemExit):
         evaluate.parse_args(["--method", "only_a_name"])
 

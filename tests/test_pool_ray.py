@@ -106,7 +106,8 @@ def test_killed_worker_learner_and_replay_are_restarted_or_rebuilt(cluster, tmp_
     runner = RayRunner(cfg, tmp_path / "faults", log=lines.append)
     watch = _Watch()
     state = {"worker_killed_at": None, "learner_killed_at": None, "ckpt_updates": None,
-             "replay_killed_at": None, "updates_at_replay_kill": None}
+             "replay_killed_at": None, "updates_at_replay_kill": None, "version_before": None,
+             "version_after": None}
 
     def faults(r: RayRunner) -> None:
         if state["worker_killed_at"] is None and r.coord.env_steps > 3000:
@@ -116,8 +117,11 @@ def test_killed_worker_learner_and_replay_are_restarted_or_rebuilt(cluster, tmp_
                 and r.last_checkpoint is not None and r.coord.updates[1] > 0):
             ckpt = open_checkpoint(r.last_checkpoint)
             state["ckpt_updates"] = ckpt.load_state("learner_1")["num_updates"]
+            state["version_before"] = ray.get(r.store.versions.remote())[1]
             os.kill(ray.get(r.learners[1].pid.remote()), signal.SIGKILL)
             state["learner_killed_at"] = r.coord.env_steps
+        if state["version_after"] is None and r.learner_rebuilds == 1:
+            state["version_after"] = ray.get(r.store.versions.remote())[1]
         if (state["replay_killed_at"] is None and r.learner_rebuilds >= 1
                 and r.coord.env_steps > state["learner_killed_at"] + 2000):
             watch.active = False
@@ -132,8 +136,14 @@ def test_killed_worker_learner_and_replay_are_restarted_or_rebuilt(cluster, tmp_
     assert summary["worker_restarts"] >= 1 and "rollout worker 0 died" in log
     assert summary["env_steps"] >= 16000  # training continued to the budget
     assert summary["replay_episodes_by_worker"].get(0, 0) > 0
-    assert summary["learner_rebuilds"] >= 1
+    # only what was killed was restarted or rebuilt: the replay's death made the calls of live
+    # workers and learners fail, which must not be taken for their own deaths
+    assert summary["worker_restarts"] == 1 and len(re.findall(r"rollout worker \d+ died", log)) == 1, log
+    assert summary["learner_rebuilds"] == 1, log
     assert "learner member1 died" in log and "rebuilt from checkpoint" in log
+    # the rebuilt learner is behind its predecessor's published versions, yet publishes newer
+    # ones (the store keeps only newer versions; workers and peers key on them)
+    assert state["version_after"] > state["version_before"] >= 0
     # the rebuilt learner restarted from the checkpoint's counter (not from zero) and went on
     rebuilt = re.search(r"learner member1 died .*rebuilt from checkpoint \S+ at update (\d+)", log)
     assert rebuilt and int(rebuilt.group(1)) == state["ckpt_updates"], log

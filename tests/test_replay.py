@@ -486,6 +486,7 @@ def test_bad_state_dicts_name_the_problem():
         ("rng_state", "{}", "bad rng_state"),
         ("tree", np.zeros(3), "tree shape"),
         ("tree", np.zeros_like(state["tree"]), "tree leaves must be > 0"),
+        ("tree", state["tree"] + np.eye(1, len(state["tree"]), 1)[0], "node 1 is .* not the sum"),
     ]:
         broken = dict(state)
         if value is None:

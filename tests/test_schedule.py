@@ -75,15 +75,26 @@ def test_warmup_samples_per_insert_and_br_rules():
     assert coord.may_update(br)
 
 
-def test_state_round_trip_and_restart_buffers():
-    coord = Coordinator(PopulationConfig(n_members=2), FlowConfig(warmup_episodes=1), 1, 1)
-    coord.record_rollout(_stats([_ep((0, 0), "sp"), _ep((0, 2), "xp", (3, 1))]))
+def test_state_round_trip_and_warmup_from_stored_sizes():
+    flow = FlowConfig(warmup_episodes=2, max_samples_per_insert=0.0, min_samples_per_insert=0.0)
+    coord = Coordinator(PopulationConfig(n_members=2), flow, 1, 1)
+    coord.record_rollout(_stats([_ep((0, 0), "sp")] * 3 + [_ep((0, 2), "xp", (3, 1))] * 3))
     coord.record_update(0, 5, 10)
-    other = Coordinator(PopulationConfig(n_members=2), FlowConfig(warmup_episodes=1), 1, 1)
+    assert coord.may_update(0)
+    other = Coordinator(PopulationConfig(n_members=2), flow, 1, 1)
     other.load_state_dict(coord.state_dict())
     assert other.state_dict() == coord.state_dict()
-    other.restart_buffers([0])
+    assert other.may_update(0)
+    # restored buffers that hold fewer episodes than were counted (replay not saved, or
+    # a rebuilt replay): warm-up counts from what they hold
+    other.set_stored({0: {"sp_size": 0, "xp_size": 1}})
     assert not other.may_update(0) and other.blocked[0] == "warmup"
+    other.record_rollout(_stats([_ep((0, 0), "sp")] * 2))
+    assert not other.may_update(0)  # SP now holds 2, XP still 1 < 2
+    other.record_rollout(_stats([_ep((0, 2), "xp", (3, 1))]))
+    assert other.may_update(0)
+    other.set_stored({0: {"sp_size": 5, "xp_size": 4}})  # restored full: no warm-up
+    assert other.may_update(0)
 
 
 @pytest.mark.parametrize("data, key", [
