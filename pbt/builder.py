@@ -93,6 +93,10 @@ class PolicyBuffers:
             for p, c in zip(*np.unique(partners, return_counts=True), strict=True):
                 self.xp_partners[int(p)] = self.xp_partners.get(int(p), 0) + int(c)
 
+    def can_sample(self) -> bool:
+        """Whether each buffer holds at least one batch of episodes."""
+        return len(self.sp) >= self.sp_batch and (self.xp is None or len(self.xp) >= self.xp_batch)
+
     def sample(self) -> tuple[Batch, Batch | None]:
         sp = self.sp.sample(self.sp_batch)
         xp = self.xp.sample(self.xp_batch) if self.xp is not None else None
@@ -140,8 +144,20 @@ def make_buffers(cfg: PoolConfig, policy_id: int) -> PolicyBuffers:
                          trains_on_xp=cfg.population.train_br)
 
 
-def make_worker(cfg: PoolConfig, worker_id: int, *, restart: int = 0) -> RolloutWorker:
-    """A rollout worker; `restart` > 0 gives a restarted worker fresh random streams."""
+def worker_seed(cfg: PoolConfig, worker_id: int, *, restart: int = 0, session: int = 0) -> int:
+    """Seed of rollout worker `worker_id` (its decks, Other-Play draws and exploration noise).
+
+    `restart` > 0: a restarted worker's fresh streams. `session`: how many times the run was
+    resumed (checkpoint meta ``resumes``), so a resumed session plays new decks instead of
+    replaying the first session's; session 0 (a fresh run) keeps the seeds runs always had.
+    """
+    if session == 0:
+        return derive_seed(cfg.seed, "worker", worker_id, restart)
+    return derive_seed(cfg.seed, "worker", worker_id, restart, "session", session)
+
+
+def make_worker(cfg: PoolConfig, worker_id: int, *, restart: int = 0, session: int = 0) -> RolloutWorker:
+    """A rollout worker; `restart` and `session` select its random streams (see `worker_seed`)."""
     return RolloutWorker(worker_id, cfg.env, cfg.network, cfg.exploration, cfg.population.policy_ids,
                          cfg.rollout.games_per_worker,
-                         seed=derive_seed(cfg.seed, "worker", worker_id, restart))
+                         seed=worker_seed(cfg, worker_id, restart=restart, session=session))

@@ -225,7 +225,7 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _read_manifest(ckpt: Path) -> dict[str, Any]:
+def read_manifest(ckpt: Path) -> dict[str, Any]:
     """Parse and check ``ckpt/manifest.json``; CheckpointError names what is wrong."""
     path = ckpt / MANIFEST
     if not path.is_file():
@@ -260,7 +260,7 @@ def _read_manifest(ckpt: Path) -> dict[str, Any]:
 
 def _seq_or_none(ckpt: Path) -> int | None:
     try:
-        return _read_manifest(ckpt)["seq"]
+        return read_manifest(ckpt)["seq"]
     except (CheckpointError, OSError):
         return None
 
@@ -672,7 +672,7 @@ def open_checkpoint(path: str | Path, expected_config: dict[str, Any] | Any | No
             raise CheckpointError(f"no complete checkpoint under {p} (looked for {p}/{MANIFEST}, "
                                   f"{_root_of(p)}/{LATEST} and {_root_of(p)}/{CKPT_PREFIX}*)")
         ckpt = found
-    manifest = _read_manifest(ckpt)
+    manifest = read_manifest(ckpt)
     _verify_files(ckpt, manifest)
     if expected_config is not None:
         if dataclasses.is_dataclass(expected_config) and not isinstance(expected_config, type):

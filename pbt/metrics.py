@@ -12,6 +12,10 @@ run are identical. Tag scheme (``<p>`` is ``member0``.. or ``br``)::
     snapshot/version/<p>, snapshot/worker_staleness/<p>, br/member_staleness/<member>
     perf/env_steps_per_s, perf/learner_updates_per_s, progress/env_steps, progress/updates/<p>
     eval/sp/<p>, eval/xp/<member>, eval/xp_mean, eval/bomb_rate/<p>, eval/perfect_rate/<p>
+
+perf/* are rates since the previous TensorBoard tick of this session (after a resume, from the
+restored counters); a tick that cannot measure one (an interval of ~0, or the forced tick at
+the end with no progress since the last) leaves it out instead of logging 0.
 """
 
 from __future__ import annotations
@@ -36,6 +40,44 @@ def _fmt_time(seconds: float) -> str:
     return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
+MIN_RATE_INTERVAL_S = 1e-3
+"""A rate over a shorter interval is not measured (skipped, never logged as 0 or infinity)."""
+
+
+def _counts(coord: Coordinator) -> dict[str, int]:
+    return {"env_steps": coord.env_steps, "learner_updates": sum(coord.updates.values())}
+
+
+class RateMeter:
+    """Per-second rates of counters from their deltas between consecutive ticks.
+
+    `mark` sets the reference (a session's start: after a resume the restored counters, so a
+    rate never divides the whole run's count by this session's time); `tick` returns the rates
+    since the previous tick (or mark) and moves the reference there. An interval shorter than
+    MIN_RATE_INTERVAL_S returns {} and keeps the reference, so the next tick spans both.
+    """
+
+    def __init__(self) -> None:
+        self._t: float | None = None
+        self._counts: dict[str, int] = {}
+
+    def mark(self, now: float, counts: Mapping[str, int]) -> None:
+        self._t, self._counts = now, dict(counts)
+
+    def tick(self, now: float, counts: Mapping[str, int], skip_unchanged: bool = False) -> dict[str, float]:
+        """`skip_unchanged`: leave out counters that did not move (an off-schedule tick)."""
+        if self._t is None:
+            self.mark(now, counts)
+            return {}
+        dt = now - self._t
+        if dt < MIN_RATE_INTERVAL_S:
+            return {}
+        out = {k: (v - self._counts.get(k, 0)) / dt for k, v in counts.items()
+               if not (skip_unchanged and v == self._counts.get(k, 0))}
+        self.mark(now, counts)
+        return out
+
+
 class RunMetrics:
     """Rolling aggregates over the last `window` games per pairing and the last learner extras."""
 
@@ -50,9 +92,12 @@ class RunMetrics:
         self.replay: dict[int, dict[str, int]] = {p: {} for p in policy_ids}
         self.worker_versions: dict[int, dict[int, int]] = {}  # worker -> policy -> version
         self.eval: dict[str, float] = {}
-        self._rate_t = time.monotonic()
-        self._rate_steps = 0
-        self._rate_updates = 0
+        # rates from deltas since the previous tick: one clock for TensorBoard, one for the
+        # progress line (the two tick at their own intervals)
+        self._tb_rates = RateMeter()
+        self._line_rates = RateMeter()
+        self.perf: dict[str, float] = {}
+        """perf/* rates of the latest TensorBoard tick; {} when it could not measure one."""
         self.steps_per_s = 0.0
         self.updates_per_s = 0.0
 
@@ -79,15 +124,23 @@ class RunMetrics:
     def on_replay(self, pid: int, counts: Mapping[str, int]) -> None:
         self.replay[pid] = dict(counts)
 
-    def rates(self, coord: Coordinator) -> None:
-        now = time.monotonic()
-        dt = now - self._rate_t
-        if dt < 1e-3:
-            return
-        updates = sum(coord.updates.values())
-        self.steps_per_s = (coord.env_steps - self._rate_steps) / dt
-        self.updates_per_s = (updates - self._rate_updates) / dt
-        self._rate_t, self._rate_steps, self._rate_updates = now, coord.env_steps, updates
+    def start_session(self, coord: Coordinator, now: float | None = None) -> None:
+        """Measure rates from here: `coord`'s counters now (restored ones after a resume)."""
+        now = time.monotonic() if now is None else now
+        counts = _counts(coord)
+        self._tb_rates.mark(now, counts)
+        self._line_rates.mark(now, counts)
+
+    def rates(self, coord: Coordinator, now: float | None = None, force: bool = False) -> None:
+        """The TensorBoard tick's rates into `perf` (and `steps_per_s`, `updates_per_s`).
+
+        `force`: an off-schedule tick (the end of the run): a counter that has not moved since
+        the previous tick gets no rate rather than a 0 for the time spent evaluating."""
+        now = time.monotonic() if now is None else now
+        rates = self._tb_rates.tick(now, _counts(coord), skip_unchanged=force)
+        self.perf = {f"perf/{k}_per_s": v for k, v in rates.items()}
+        self.steps_per_s = rates.get("env_steps", self.steps_per_s)
+        self.updates_per_s = rates.get("learner_updates", self.updates_per_s)
 
     def mean_sp(self) -> float:
         vals = [np.mean(d) for d in self.sp_scores.values() if d]
@@ -127,17 +180,23 @@ class RunMetrics:
             for i, s in coord.member_staleness().items():
                 if s >= 0:
                     out[f"br/member_staleness/{self.name(i)}"] = float(s)
-        out["perf/env_steps_per_s"] = self.steps_per_s
-        out["perf/learner_updates_per_s"] = self.updates_per_s
+        out.update(self.perf)
         out["progress/env_steps"] = float(coord.env_steps)
         out.update(self.eval)
         return out
 
     def progress_line(self, coord: Coordinator, total_steps: int, elapsed: float,
-                      steps_this_session: int, wall_left: float | None = None) -> str:
-        """`elapsed`: seconds of this session; `wall_left`: seconds left of a wall-clock budget."""
+                      steps_this_session: int, wall_left: float | None = None,
+                      now: float | None = None, force: bool = False) -> str:
+        """`elapsed`: seconds of this session; `wall_left`: seconds left of a wall-clock budget.
+
+        The steps/s shown are those since the previous progress line (the session's average
+        when that interval measures nothing, e.g. at the end of the run)."""
+        now = time.monotonic() if now is None else now
         frac = min(coord.env_steps / max(total_steps, 1), 1.0)
         rate = steps_this_session / elapsed if elapsed > 0 else 0.0
+        recent = self._line_rates.tick(now, _counts(coord), skip_unchanged=force)
+        shown = recent.get("env_steps", rate)
         eta = (total_steps - coord.env_steps) / rate if rate > 0 else float("inf")
         if wall_left is not None:
             eta = min(eta, max(wall_left, 0.0))
@@ -147,7 +206,7 @@ class RunMetrics:
                 f"| updates {ups} | SP {self.mean_sp():.2f}")
         if self.br is not None:
             line += f" XP {self.mean_xp():.2f}"
-        line += f" | {self.steps_per_s:,.0f} steps/s | ETA {_fmt_time(eta) if np.isfinite(eta) else '?'}"
+        line += f" | {shown:,.0f} steps/s | ETA {_fmt_time(eta) if np.isfinite(eta) else '?'}"
         if blocked:
             line += " | waiting: " + ", ".join(f"{k}={v}" for k, v in sorted(blocked.items()))
         return line

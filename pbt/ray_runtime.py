@@ -184,14 +184,14 @@ class LearnerActor:
 class RolloutActor:
     """A `RolloutWorker` that refreshes snapshots per call and pushes episodes to the replays."""
 
-    def __init__(self, cfg: PoolConfig, worker_id: int, replays: dict[int, Any], store):
+    def __init__(self, cfg: PoolConfig, worker_id: int, replays: dict[int, Any], store, session: int = 0):
         _set_threads(cfg.rollout.torch_threads)
         with warnings.catch_warnings():  # the property warns about an internal deprecated call
             warnings.simplefilter("ignore")
             restarted = ray.get_runtime_context().was_current_actor_reconstructed
         # a restarted worker must not replay the random stream of its previous life
         restart = int.from_bytes(os.urandom(4), "little") if restarted else 0
-        self.worker = make_worker(cfg, worker_id, restart=restart)
+        self.worker = make_worker(cfg, worker_id, restart=restart, session=session)
         self.replays, self.store = replays, store
         self.worker_id = worker_id
         # inserts of the previous call, still in flight, and its stats (reported once they land)
@@ -344,7 +344,7 @@ class RayRunner(RunnerBase):
             opts["scheduling_strategy"] = "SPREAD"
         # the config goes by value (small, inlined in the creation task): Ray re-runs the
         # constructor on restart, and an argument held only in the object store could be gone
-        return RolloutActor.options(**opts).remote(self.cfg, w, self.replays, self.store)
+        return RolloutActor.options(**opts).remote(self.cfg, w, self.replays, self.store, self.resumes)
 
     # --------------------------------------------------------------- hooks
     def learner_states(self) -> dict[int, dict[str, Any]]:

@@ -32,7 +32,13 @@ from pbt.builder import (
     make_worker,
     sample_key,
 )
-from pbt.checkpoint import CheckpointError, CheckpointWriter, latest_checkpoint, open_checkpoint
+from pbt.checkpoint import (
+    CheckpointError,
+    CheckpointReader,
+    CheckpointWriter,
+    latest_checkpoint,
+    open_checkpoint,
+)
 from pbt.config import to_dict
 from pbt.core import Snapshot, policy_name
 from pbt.evaluation import evaluation_report
@@ -56,8 +62,18 @@ class RunnerBase(abc.ABC):
         self.cfg = cfg
         self.log = log or _print
         self.logdir = Path(logdir)
+        self.resume_from = Path(resume) if resume is not None else None
+        self.elapsed_before = 0.0  # wall seconds of earlier sessions of this run (resume)
+        self.resumes = 0  # sessions before this one (0: a fresh run); seeds the rollout workers
+        # A resume is checked (checkpoint complete, files intact, config compatible) before
+        # anything is written, so a rejected resume leaves the run directory as it was.
+        self._resume_reader: CheckpointReader | None = None
+        if self.resume_from is not None:
+            self._resume_reader = self._open_resume(self.resume_from)
+            self.resumes = int(self._resume_reader.meta.get("resumes", 0)) + 1
         self.logdir.mkdir(parents=True, exist_ok=True)
-        (self.logdir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+        if self.resume_from is None:
+            self._write_config()  # a resume writes it once restore() has succeeded
         self.ckpt_root = self.logdir / "checkpoints"
         self.ckpt_writer = CheckpointWriter(self.ckpt_root, keep=cfg.checkpoint.keep)
         self.dims: EnvDims = env_dims(cfg)
@@ -66,15 +82,23 @@ class RunnerBase(abc.ABC):
         self.n = cfg.population.n_members
         self.coord = Coordinator(cfg.population, cfg.flow, cfg.learner.batch_size, cfg.xp_batch_size)
         self.metrics = RunMetrics(self.n, self.policy_ids, self.br)
-        self.resume_from = Path(resume) if resume is not None else None
-        self.elapsed_before = 0.0  # wall seconds of earlier sessions of this run (resume)
-        self.resumes = 0
         self.worker_restarts = 0
         self.last_checkpoint: Path | None = None
         self._t_start = time.monotonic()
         self._steps_at_start = 0
         self._last_progress = self._last_tb = self._last_ckpt = time.monotonic()
         self._next_eval = cfg.eval.every_env_steps or None
+        self.metrics.start_session(self.coord, self._t_start)
+
+    def _write_config(self) -> None:
+        (self.logdir / "config.yaml").write_text(yaml.safe_dump(to_dict(self.cfg), sort_keys=False))
+
+    def _open_resume(self, where: str | Path) -> CheckpointReader:
+        """The checkpoint `where` names, verified against this run's config (writes nothing)."""
+        path = latest_checkpoint(where)
+        if path is None:
+            raise CheckpointError(f"--resume {where}: no complete checkpoint found there")
+        return open_checkpoint(path, expected_config=to_dict(self.cfg), ignore=RESUME_MAY_CHANGE)
 
     # ------------------------------------------------------------------ hooks
     @abc.abstractmethod
@@ -82,6 +106,10 @@ class RunnerBase(abc.ABC):
 
     @abc.abstractmethod
     def buffer_states(self) -> dict[int, dict[str, Any]]: ...
+
+    @abc.abstractmethod
+    def buffer_counts(self) -> dict[int, dict[str, int]]:
+        """`PolicyBuffers.counts()` of every policy."""
 
     @abc.abstractmethod
     def store_state(self) -> dict[str, Any]: ...
@@ -123,25 +151,31 @@ class RunnerBase(abc.ABC):
         return path
 
     def restore(self, where: str | Path) -> None:
-        path = latest_checkpoint(where)
-        if path is None:
-            raise CheckpointError(f"--resume {where}: no complete checkpoint found there")
-        reader = open_checkpoint(path, expected_config=to_dict(self.cfg), ignore=RESUME_MAY_CHANGE)
+        reader = self._resume_reader
+        if reader is None or Path(where) != self.resume_from:
+            reader = self._open_resume(where)
+        self._resume_reader = None  # verified once, used once
+        path = reader.path
         learners = {pid: reader.load_state(f"learner_{pid}") for pid in self.policy_ids}
         buffers = None
         if reader.meta.get("replay_saved"):
             buffers = {pid: load_state(reader.file(f"replay_{pid}.npz")) for pid in self.policy_ids}
         store = reader.load_state("store")
         self.coord.load_state_dict(reader.load_state("coordinator"))
-        if buffers is None:
-            # buffers restart empty: warm them up again before learners sample
-            self.coord.restart_buffers()
         self.load_components(learners, buffers, store)
+        # warm-up restarts from what the buffers hold (nothing when the replay was not saved)
+        self.coord.set_stored(self.buffer_counts())
         self.elapsed_before = float(reader.meta.get("elapsed_s", 0.0))
         self.resumes = int(reader.meta.get("resumes", 0)) + 1
         self.worker_restarts = int(reader.meta.get("worker_restarts", 0))
         self._steps_at_start = self.coord.env_steps
+        # evaluations continue on the schedule of the restored counters: the next multiple of
+        # eval.every_env_steps ahead (those up to the checkpoint ran before it was taken)
+        every = self.cfg.eval.every_env_steps
+        self._next_eval = (self.coord.env_steps // every + 1) * every if every else None
+        self.metrics.start_session(self.coord)
         self.last_checkpoint = path
+        self._write_config()
         self.log(f"resumed from {path}: env steps {self.coord.env_steps:,}, updates "
                  + ", ".join(f"{policy_name(p, self.n)} {u}" for p, u in self.coord.updates.items()))
 
@@ -165,15 +199,16 @@ class RunnerBase(abc.ABC):
     def periodic(self, force: bool = False) -> None:
         now = time.monotonic()
         if force or now - self._last_tb >= self.cfg.logging.tb_every_s:
-            self.metrics.rates(self.coord)
+            self.metrics.rates(self.coord, now=now, force=force)
             self.log_scalars(self.coord.env_steps, self.metrics.scalars(self.coord))
             self._last_tb = now
         if force or now - self._last_progress >= self.cfg.logging.progress_every_s:
             wall = self.cfg.budget.max_wall_s
             self.log(self.metrics.progress_line(self.coord, self.cfg.budget.total_env_steps,
-                                                time.monotonic() - self._t_start,
+                                                now - self._t_start,
                                                 self.coord.env_steps - self._steps_at_start,
-                                                wall - self.elapsed() if wall else None))
+                                                wall - self.elapsed() if wall else None,
+                                                now=now, force=force))
             self._last_progress = now
         every = self.cfg.checkpoint.every_s
         if every and now - self._last_ckpt >= every:
@@ -196,6 +231,11 @@ class RunnerBase(abc.ABC):
                                       if k.startswith(("eval/sp", "eval/xp"))))
 
     def banner(self) -> None:
+        """Announce the run; both runtimes call it right before their loop, so it also starts
+        this session's rate clocks and TensorBoard / progress intervals (setup not counted)."""
+        now = time.monotonic()
+        self.metrics.start_session(self.coord, now)
+        self._last_tb = self._last_progress = now
         self.log(f"run '{self.cfg.name}' ({self.cfg.runtime}): population {self.n}"
                  + (" + BR" if self.br is not None else " (no BR)")
                  + f", TrajeDi alpha {self.cfg.learner.trajedi.alpha}, budget "
@@ -217,10 +257,11 @@ class SerialRunner(RunnerBase):
         self.store = SnapshotStore()
         for learner in self.learners.values():
             self.store.put(learner.snapshot())
-        self.workers = [make_worker(cfg, w) for w in range(cfg.rollout.num_workers)]
-        self.tb = TBLogger(self.logdir / "tb")
+        # a resumed session's workers play new decks and exploration noise (seeded by session)
+        self.workers = [make_worker(cfg, w, session=self.resumes) for w in range(cfg.rollout.num_workers)]
         if self.resume_from is not None:
             self.restore(self.resume_from)
+        self.tb = TBLogger(self.logdir / "tb")
         for pid in self.policy_ids:
             self.coord.record_publish(pid, self.store.versions()[pid])
         matches = self.coord.matches()
@@ -233,6 +274,9 @@ class SerialRunner(RunnerBase):
 
     def buffer_states(self) -> dict[int, dict[str, Any]]:
         return {pid: b.state_dict() for pid, b in self.buffers.items()}
+
+    def buffer_counts(self) -> dict[int, dict[str, int]]:
+        return {pid: b.counts() for pid, b in self.buffers.items()}
 
     def store_state(self) -> dict[str, Any]:
         return self.store.state_dict()
@@ -282,7 +326,8 @@ class SerialRunner(RunnerBase):
             # learners: round robin while the flow control allows; without a samples-per-insert
             # bound, one update each per rollout round keeps the serial loop finite
             for _ in range(10_000):
-                ready = [pid for pid in self.policy_ids if self.coord.may_update(pid)]
+                ready = [pid for pid in self.policy_ids
+                         if self.coord.may_update(pid) and self.buffers[pid].can_sample()]
                 for pid in ready:
                     self._update(pid)
                 if not ready or self.cfg.flow.max_samples_per_insert <= 0:
