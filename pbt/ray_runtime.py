@@ -393,7 +393,9 @@ class RayRunner(RunnerBase):
             cap = min(cap, room)
         if pid == self.br and self.cfg.flow.br_updates_per_member_update > 0:
             slowest = min(self.coord.updates[i] for i in range(self.n))
-            room = int(self.cfg.flow.br_updates_per_member_update * slowest + 1 - self.coord.updates[pid])
+            asked = sum(c.asked for c in self.inflight.values() if c.role == "learner" and c.index == pid)
+            room = int(self.cfg.flow.br_updates_per_member_update * slowest + 1
+                       - self.coord.updates[pid] - asked)
             cap = min(cap, room)
         return max(cap, 0)
 
@@ -489,7 +491,7 @@ class RayRunner(RunnerBase):
                 ray.get(self.workers[w].pid.remote(), timeout=max(deadline - time.monotonic(), 1.0))
                 # a restarted actor re-ran its constructor with the replay handles of its
                 # creation; some may have been rebuilt since
-                ray.get(self.workers[w].set_replays.remote(self.replays))
+                ray.get(self.workers[w].set_replays.remote(self.replays), timeout=self.cfg.ray.call_timeout_s)
                 return
             except ActorUnavailableError:  # still restarting
                 if time.monotonic() > deadline:
@@ -599,6 +601,8 @@ class RayRunner(RunnerBase):
             elif call.role == "learner":
                 self._undo_samples(call)
                 self._rebuild_learner(call.index, reason="hung")
+            else:
+                ray.cancel(ref, force=True)  # a hung evaluation task: free its CPU; skipped
 
     # ---------------------------------------------------------------- loop
     def _drain(self) -> None:
