@@ -61,6 +61,13 @@ class TrajediConfig:
     1 = whole-trajectory JSD, 0 = per-action JSD. Our choice (the paper gives no Hanabi value)."""
     estimator: Literal["tangent", "exact"] = "tangent"
     """'tangent': the paper's eq. 6; 'exact': the exact gradient of DESIGN.md section 2b."""
+    include_score_term: bool = False
+    """'tangent' only. False = eq. 6 exactly as printed in the paper, the default every existing
+    config and measured result uses. Eq. 6 drops (1/n) E_{pi_i}[(1/T) sum_t grad log delta_i,t],
+    which is zero when every game has the same length T (or gamma = 1) but not in expectation
+    when T(tau) varies and gamma < 1, as Hanabi game lengths do: False is then biased.
+    True = keep that term: unbiased for grad JSD~_gamma on variable-length games
+    (pbt/trajedi.py `trajedi_surrogate`)."""
     is_level: Literal["trajectory", "local"] = "local"
     """Off-policy importance weights: 'trajectory' = pi_i(tau) / mu(tau); 'local' = the
     gamma-kernel version rho_t (DESIGN.md section 3). Our choice."""
@@ -74,6 +81,9 @@ class TrajediConfig:
     def __post_init__(self) -> None:
         check(self.alpha >= 0.0, "alpha", f"must be >= 0, got {self.alpha}")
         check(0.0 <= self.gamma <= 1.0, "gamma", f"must be in [0, 1], got {self.gamma}")
+        check(not self.include_score_term or self.estimator == "tangent", "include_score_term",
+              f"applies only to estimator 'tangent' (the exact estimator drops nothing), got "
+              f"estimator {self.estimator!r}")
         check(self.is_clip is None or self.is_clip > 0.0, "is_clip",
               f"must be > 0 or null, got {self.is_clip}")
 
@@ -195,9 +205,11 @@ class R2D2Learner:
         term or its monitor is on: every member other than this one; extra
         entries such as the BR or this learner's own snapshot are ignored).
         Keys: loss, td_loss, aux_loss, aux_acc, q_mean, grad_norm, num_updates,
-        target_synced; with TrajeDi: trajedi_loss, jsd, is_mean, is_max,
-        is_ess, is_clipped_frac; "sp_priorities" / "xp_priorities" ([B]
-        float64 numpy) for each batch given.
+        target_synced; with TrajeDi: trajedi_loss, jsd, jsd_tangent, is_mean,
+        is_max, is_ess (after truncation), is_ess_unclipped (before),
+        is_clipped_frac, log_ratio_mean and log_ratio_max (of log pi_hat(tau) /
+        pi_i(tau); see `pbt.trajedi.trajedi_surrogate`); "sp_priorities" /
+        "xp_priorities" ([B] float64 numpy) for each batch given.
         """
         if sp_batch is None and xp_batch is None:
             raise ValueError("update: got neither an SP nor an XP batch")
@@ -394,7 +406,8 @@ class R2D2Learner:
         weight = torch.as_tensor(np.asarray(batch.is_weight, dtype=np.float32)).to(dev)
         return trajedi_surrogate(torch.stack(logp), self.policy_id, mask, tc.gamma,
                                  estimator=tc.estimator, log_mu=log_mu, is_level=tc.is_level,
-                                 is_clip=tc.is_clip, sample_weight=weight)
+                                 is_clip=tc.is_clip, sample_weight=weight,
+                                 include_score_term=tc.include_score_term)
 
     def _latest_members(self, members: Sequence[Snapshot]) -> dict[int, Snapshot]:
         latest: dict[int, Snapshot] = {}

@@ -7,7 +7,8 @@ run are identical. Tag scheme (``<p>`` is ``member0``.. or ``br``)::
     score/sp/<p>, score/xp/<member> (with the BR), score/xp/mean
     episode/length/<p>
     loss/td/<p>, loss/aux/<p>, aux/acc/<p>, learner/<extra>/<p>
-    trajedi/jsd/<member>, trajedi/jsd_mean, trajedi/is_mean|is_max|is_ess/<member>
+    trajedi/jsd/<member>, trajedi/jsd_mean,
+    trajedi/is_mean|is_max|is_ess|is_ess_unclipped|log_ratio_mean|log_ratio_max/<member>
     replay/sp_size/<p>, replay/xp_size/<p>
     snapshot/version/<p>, snapshot/worker_staleness/<p>, br/member_staleness/<member>
     perf/env_steps_per_s, perf/learner_updates_per_s, progress/env_steps, progress/updates/<p>
@@ -32,7 +33,8 @@ from pbt.schedule import Coordinator
 # learner extras with a dedicated tag; every other scalar goes to learner/<key>/<p>
 _NAMED = {"td_loss": "loss/td", "aux_loss": "loss/aux", "aux_acc": "aux/acc",
           "jsd": "trajedi/jsd", "is_mean": "trajedi/is_mean", "is_max": "trajedi/is_max",
-          "is_ess": "trajedi/is_ess"}
+          "is_ess": "trajedi/is_ess", "is_ess_unclipped": "trajedi/is_ess_unclipped",
+          "log_ratio_mean": "trajedi/log_ratio_mean", "log_ratio_max": "trajedi/log_ratio_max"}
 
 
 def _fmt_time(seconds: float) -> str:

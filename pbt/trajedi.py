@@ -414,38 +414,52 @@ def _check_surrogate_args(logp, member, mask, estimator, log_mu, is_level, is_cl
 
 
 def _log_importance(x_i: Tensor, log_mu: Tensor | None, mask: Tensor, gamma: float,
-                    is_level: str, is_clip: float | None) -> tuple[Tensor, Tensor]:
-    """Detached float64 log rho, [B, 1] (trajectory) or [B, T] (local), and the clipped flags."""
+                    is_level: str, is_clip: float | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Detached float64 log rho, [B, 1] (trajectory) or [B, T] (local): truncated, the clipped
+    flags, and before truncation (the last only for the logged statistics)."""
     B, T = mask.shape
     if log_mu is None:
         zeros = torch.zeros((B, 1) if is_level == "trajectory" else (B, T), dtype=x_i.dtype,
                             device=x_i.device)
-        return zeros, torch.zeros(zeros.shape, dtype=torch.bool, device=x_i.device)
+        return zeros, torch.zeros(zeros.shape, dtype=torch.bool, device=x_i.device), zeros
     diff = x_i - _masked_logp(log_mu.detach().to(x_i.dtype), mask)  # [B, T], 0 at masked
     if is_level == "trajectory":
         log_rho = diff.sum(-1, keepdim=True)  # [B, 1] log pi_i(tau)/mu(tau)
     else:
         log_rho = _kernel_of_masked(diff, mask, gamma)  # [B, T] log rho_t
     if is_clip is None:
-        return log_rho, torch.zeros(log_rho.shape, dtype=torch.bool, device=x_i.device)
+        return log_rho, torch.zeros(log_rho.shape, dtype=torch.bool, device=x_i.device), log_rho
     log_c = math.log(float(is_clip))
-    return log_rho.clamp_max(log_c), log_rho > log_c
+    return log_rho.clamp_max(log_c), log_rho > log_c, log_rho
 
 
-def _is_stats(log_rho: Tensor, clipped: Tensor, select: Tensor, max_log_ratio: float,
+def _ess(r: Tensor, count: Tensor) -> Tensor:
+    """(sum r)^2 / (N sum r^2) of weights r that are 0 outside the N selected entries."""
+    s1, s2 = r.sum(), (r * r).sum()
+    return s1 * s1 / (count * s2.clamp_min(torch.finfo(r.dtype).tiny))
+
+
+def _is_stats(log_rho: Tensor, clipped: Tensor, log_rho_raw: Tensor, log_ratio: Tensor,
+              select: Tensor, valid_w: Tensor, max_log_ratio: float,
               dtype: torch.dtype) -> dict[str, Tensor]:
     # Masked reductions rather than boolean indexing: no host sync on an accelerator.
-    rho = torch.exp(log_rho.clamp_max(max_log_ratio))
-    rho, select = torch.broadcast_tensors(rho, select)
-    zero = torch.zeros((), dtype=rho.dtype, device=rho.device)
-    r = torch.where(select, rho, zero)
-    count = select.sum().clamp_min(1).to(rho.dtype)
-    s1, s2 = r.sum(), (r * r).sum()
+    zero = torch.zeros((), dtype=log_rho.dtype, device=log_rho.device)
+
+    def selected(x: Tensor) -> Tensor:
+        return torch.where(select, torch.exp(x.clamp_max(max_log_ratio)), zero)
+
+    select = torch.broadcast_to(select, torch.broadcast_shapes(select.shape, log_rho.shape))
+    r, r_raw = selected(log_rho), selected(log_rho_raw)
+    count = select.sum().clamp_min(1).to(r.dtype)
+    n_traj = valid_w.sum().clamp_min(1).to(r.dtype)
     return {
-        "is_mean": (s1 / count).to(dtype),
+        "is_mean": (r.sum() / count).to(dtype),
         "is_max": r.max().to(dtype),  # rho > 0, so the zeros of unselected entries never win
-        "is_ess": (s1 * s1 / (count * s2.clamp_min(torch.finfo(rho.dtype).tiny))).to(dtype),
+        "is_ess": _ess(r, count).to(dtype),
+        "is_ess_unclipped": _ess(r_raw, count).to(dtype),
         "is_clipped_frac": ((clipped & select).sum() / count).to(dtype),
+        "log_ratio_mean": (torch.where(valid_w, log_ratio, zero).sum() / n_traj).to(dtype),
+        "log_ratio_max": torch.where(valid_w, log_ratio, -math.inf).max().to(dtype),
     }
 
 
@@ -498,9 +512,14 @@ def trajedi_surrogate(logp: Tensor, member: int, mask: Tensor, gamma: float, *,
         log delta_hat_t)]; the population JSD_gamma is the mean of these over members.
         ``"jsd_tangent"``: the same for the tangent integrand (estimates member i's JSD~ term).
         ``"is_mean"``, ``"is_max"``: of the (truncated) weights rho; ``"is_ess"``: effective
-        sample size as a fraction, (sum rho)^2 / (N sum rho^2); ``"is_clipped_frac"``: fraction
-        with rho > c. Over the N trajectories with w_b > 0 (trajectory level) or their valid
-        steps (local level). On-policy: 1, 1, 1, 0.
+        sample size as a fraction, (sum rho)^2 / (N sum rho^2); ``"is_ess_unclipped"``: the same
+        before truncation (equal to ``"is_ess"`` when ``is_clip`` is None); ``"is_clipped_frac"``:
+        fraction with rho > c. Over the N trajectories with w_b > 0 (trajectory level) or their
+        valid steps (local level). On-policy: 1, 1, 1, 1, 0.
+        ``"log_ratio_mean"``, ``"log_ratio_max"``: of log(pi_hat(tau)/pi_i(tau)), the ratio in
+        the coefficients, over the trajectories with w_b > 0 (unweighted). It is >= -log n; its
+        mean on pi_i's own samples estimates -KL(pi_i || pi_hat); a large max flags coefficients
+        near the ``max_log_ratio`` clamp.
     """
     g = _check_gamma(gamma)
     n, B, T, i = _check_surrogate_args(logp, member, mask, estimator, log_mu, is_level, is_clip,
@@ -520,7 +539,8 @@ def trajedi_surrogate(logp: Tensor, member: int, mask: Tensor, gamma: float, *,
         w = sample_weight.detach().to(f64)
         log_w = torch.log(w) - torch.log(w.sum())  # [B], -inf where w_b = 0
     x_i = _masked_logp(logp[i].detach().to(f64), m)  # [B, T]
-    log_rho, clipped = _log_importance(x_i, log_mu, m, g, is_level, is_clip)  # [B, 1] or [B, T]
+    # [B, 1] (trajectory) or [B, T] (local)
+    log_rho, clipped, log_rho_raw = _log_importance(x_i, log_mu, m, g, is_level, is_clip)
     log_W = (log_w[:, None] + log_rho).clamp_max(cap)  # [B, 1] or [B, T]
     W = torch.exp(log_W)
 
@@ -557,5 +577,6 @@ def trajedi_surrogate(logp: Tensor, member: int, mask: Tensor, gamma: float, *,
         valid_w = (log_w > -math.inf)[:, None]  # [B, 1]
         select = valid_w if is_level == "trajectory" else (valid_w & m)
         extras = {"jsd": jsd.to(dt), "jsd_tangent": jsd_tangent.to(dt)}
-        extras.update(_is_stats(log_rho, clipped, select, cap, dt))
+        extras.update(_is_stats(log_rho, clipped, log_rho_raw, log_ratio, select, valid_w, cap,
+                                dt))
     return loss, extras

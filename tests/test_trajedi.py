@@ -406,6 +406,7 @@ def test_jsd_extra_is_the_members_term(estimator):
         own.append(ex["jsd"].item())
         own_tan.append(ex["jsd_tangent"].item())
         assert ex["is_mean"].item() == 1 and ex["is_ess"].item() == 1
+        assert ex["is_ess_unclipped"].item() == 1
         assert ex["is_max"].item() == 1 and ex["is_clipped_frac"].item() == 0
     assert sum(own) / 3 == pytest.approx(
         jsd_gamma_exact(logp, tree.mask, 0.5, tree.log_env).item(), rel=1e-12)
@@ -524,6 +525,91 @@ def test_truncation_caps_the_weights(is_level):
                                                 - log_mu.sum(-1)) > c).double().mean().item())
         loss_w, _ = trajedi_surrogate(logp, member, mask, gamma, sample_weight=rho)
         assert loss.item() * B == pytest.approx(loss_w.item() * rho.sum().item(), rel=1e-12)
+
+
+def loop_surrogate(x, log_mu, w, lens, i, gamma, c, estimator, is_level, score_term):
+    """Plain-loop surrogate of member i (module docstring formulas, one step at a time).
+
+    x [n, B, T] and log_mu [B, T] are read with .item(); w [B] sample weights. Returns the loss,
+    its gradient w.r.t. x[i] (the coefficients are constants, so d loss / d x_i,b,u =
+    sum_t coef_ld_t gamma^|t-u| + coef_pi_t) and the extras.
+    """
+    n, B, T = x.shape
+    w_sum = sum(w[b].item() for b in range(B))
+    loss, grad = 0.0, [[0.0] * T for _ in range(B)]
+    rhos, raws, jsd, log_ratios = [], [], 0.0, []
+    for b in range(B):
+        L, wb = lens[b], w[b].item() / w_sum
+        ld = [[sum(gamma ** abs(t - u) * x[j, b, u].item() for u in range(L)) for t in range(L)]
+              for j in range(n)]
+        lpi = [sum(x[j, b, u].item() for u in range(L)) for j in range(n)]
+        lhat = [math.log(sum(math.exp(ld[j][t]) for j in range(n)) / n) for t in range(L)]
+        ratio = sum(math.exp(lpi[j]) for j in range(n)) / n / math.exp(lpi[i])
+        if wb > 0:
+            log_ratios.append(math.log(ratio))
+        diff = [x[i, b, u].item() - log_mu[b, u].item() for u in range(L)]
+        for t in range(L):
+            if is_level == "local":
+                raw = math.exp(sum(gamma ** abs(t - u) * diff[u] for u in range(L)))
+            else:
+                raw = math.exp(sum(diff))
+            rho = min(c, raw)
+            if wb > 0 and (is_level == "local" or t == 0):
+                rhos.append(rho)
+                raws.append(raw)
+            W = wb * rho / L
+            if estimator == "tangent":
+                a = W * ratio * math.exp(ld[i][t]) - (W / n if score_term else 0.0)
+                p = W * (math.exp(lhat[t]) - ld[i][t] / n)
+            else:
+                a = -(W - W * ratio * math.exp(ld[i][t] - lhat[t])) / n
+                p = -W * (ld[i][t] - lhat[t]) / n
+            loss += a * ld[i][t] + p * lpi[i]
+            jsd += W * (ld[i][t] - lhat[t])
+            for u in range(L):
+                grad[b][u] += a * gamma ** abs(t - u) + p
+
+    def ess(r):
+        return sum(r) ** 2 / (len(r) * sum(v * v for v in r))
+
+    extras = {"jsd": jsd, "is_mean": sum(rhos) / len(rhos), "is_max": max(rhos),
+              "is_ess": ess(rhos), "is_ess_unclipped": ess(raws),
+              "is_clipped_frac": sum(r > c for r in raws) / len(raws),
+              "log_ratio_mean": sum(log_ratios) / len(log_ratios),
+              "log_ratio_max": max(log_ratios)}
+    return loss, torch.tensor(grad, dtype=F64), extras, raws
+
+
+@pytest.mark.parametrize("estimator,score_term", [("tangent", False), ("tangent", True),
+                                                  ("exact", False)])
+@pytest.mark.parametrize("is_level", ["local", "trajectory"])
+def test_off_policy_surrogate_matches_loop(estimator, score_term, is_level):
+    # log mu != log pi_i, variable lengths, one zero sample weight, and a truncation bound that
+    # some weights exceed and some do not: local rho_t uses the eq. 4 kernel of log pi_i - log mu.
+    g = torch.Generator().manual_seed(50)
+    n, B, T, gamma, c, i = 3, 6, 9, 0.6, 1.3, 1
+    lens = [9, 4, 7, 1, 9, 5]
+    mask = torch.arange(T)[None] < torch.tensor(lens)[:, None]
+    x = -torch.rand(n, B, T, generator=g, dtype=F64) * 2
+    log_mu = -torch.rand(B, T, generator=g, dtype=F64) * 2
+    w = torch.rand(B, generator=g, dtype=F64) + 0.1
+    w[2] = 0.0
+    lp = torch.where(mask, x, float("nan")).requires_grad_()  # masked garbage must not leak
+    loss, ex = trajedi_surrogate(lp, i, mask, gamma, estimator=estimator, log_mu=log_mu,
+                                 is_level=is_level, is_clip=c, sample_weight=w,
+                                 include_score_term=score_term)
+    grad = torch.autograd.grad(loss, lp)[0]
+    ref, ref_grad, ref_ex, raws = loop_surrogate(x, log_mu, w, lens, i, gamma, c, estimator,
+                                                 is_level, score_term)
+    assert min(raws) < c < max(raws)  # truncation really triggers, on some weights only
+    assert ref_ex["is_ess_unclipped"] < ref_ex["is_ess"] < 1.0
+    assert loss.item() == pytest.approx(ref, rel=1e-10, abs=1e-12)
+    torch.testing.assert_close(grad[i], torch.where(mask, ref_grad, 0.0), rtol=1e-10, atol=1e-12)
+    assert ref_grad.abs().max() > 1e-3
+    for j in (0, 2):
+        assert grad[j].abs().max() == 0
+    for key, want in ref_ex.items():
+        assert ex[key].item() == pytest.approx(want, rel=1e-10, abs=1e-12), key
 
 
 # --------------------------------------------------------------------------------------------
