@@ -1,8 +1,11 @@
-"""Replay throughput on Hanabi-shaped episodes: add, sample (find + collate), update, save/load.
+"""Replay throughput on Hanabi-shaped episodes: add, sample (find + collate), update, save/load,
+and the bytes the buffer holds per episode.
 
-Episodes have the full-game shapes (D = 658 obs bytes, A = 21 moves incl. the
+Episodes have the full-game shapes (D = 658 binary obs, A = 21 moves incl. the
 no-op, H = 5, C = 5) and lengths uniform in [50, 90] (about 70 moves). Prints
-one line per measurement; the last line is a JSON object of all of them.
+one line per measurement; the last line is a JSON object of all of them. The
+buffer stores obs bit-packed (ceil(D / 8) = 83 bytes per seat and step); the
+memory line also gives what they would take unpacked (D bytes).
 
     python benchmarks/bench_replay.py [--capacity 2048] [--batch 64 128] [--reps 20]
 """
@@ -13,6 +16,7 @@ import argparse
 import json
 import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +40,21 @@ def hanabi_like(rng: np.random.Generator, T: int) -> Episode:
         aux_mask=np.ones((T, 2, H), bool), logp_mu=np.full(T, -1.0, np.float32),
         colour_perm=np.tile(np.arange(C, dtype=np.int8), (2, 1)), policy_ids=(0, 0),
         policy_versions=(0, 0), score=0, kind="sp")
+
+
+def traced_bytes_per_episode(pool: list[Episode]) -> float:
+    """Heap growth (numpy arrays and Python objects, via tracemalloc) per episode held by a
+    fresh buffer filled with `pool`: what the array byte count leaves out, measured."""
+    tracemalloc.start()
+    try:
+        buf = PrioritizedEpisodeReplay(ReplayConfig(capacity=len(pool)), seed=0)
+        empty = tracemalloc.get_traced_memory()[0]
+        for ep in pool:
+            buf.add(ep)
+        full = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    return (full - empty) / len(pool)
 
 
 def best_of(fn, reps: int) -> float:
@@ -65,6 +84,19 @@ def main() -> None:
     dt = time.perf_counter() - t0
     results["add_us_per_episode"] = dt / args.capacity * 1e6
     print(f"add: {results['add_us_per_episode']:.1f} us/episode (copy_on_add, {args.capacity} episodes)")
+
+    held = buf.stored_bytes()
+    n = len(buf)
+    steps = sum(buf[s].length for s in range(n))
+    results["stored_obs_bytes_per_episode"] = held["obs"] / n
+    results["stored_total_bytes_per_episode"] = held["total"] / n
+    results["unpacked_obs_bytes_per_episode"] = steps * 2 * D / n
+    results["stored_total_bytes_per_step"] = held["total"] / steps
+    results["traced_bytes_per_episode"] = traced_bytes_per_episode(pool)
+    print(f"stored per episode ({steps / n:.1f} steps): obs {held['obs'] / n / 1e3:.1f} kB bit-packed "
+          f"({results['unpacked_obs_bytes_per_episode'] / 1e3:.1f} kB unpacked), arrays "
+          f"{held['total'] / n / 1e3:.1f} kB ({held['total'] / steps:.0f} B/step); heap incl. "
+          f"objects {results['traced_bytes_per_episode'] / 1e3:.1f} kB (tracemalloc, {len(pool)} episodes)")
 
     for B in args.batch:
         results[f"sample_indices_B{B}_us"] = best_of(lambda B=B: buf.sample_indices(B), args.reps) * 1e6

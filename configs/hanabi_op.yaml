@@ -12,8 +12,9 @@
 # paper's main text: alpha and gamma below are our choice.
 #
 # Scale: the paper trained each agent on 2 GPUs for 48-72 h; this needs a cluster
-# (launch/cluster_aws.yaml). Replay here: 3 members + BR = 4 policies, each with an SP and an XP
-# buffer; keep replay.capacity x 100 kB x 8 buffers within the replay nodes' memory.
+# (launch/cluster_aws.yaml). Replay here: one SP buffer per member (no BR, no XP); keep
+# replay.capacity x 18 kB x n_members (about 2.4 GB per member; observations are stored
+# bit-packed, see BENCHMARKS.md) within the replay nodes' memory.
 name: op_independent
 seed: 0
 runtime: ray

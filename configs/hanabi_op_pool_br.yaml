@@ -12,7 +12,8 @@
 #
 # Scale: the paper trained each agent on 2 GPUs for 48-72 h; this needs a cluster
 # (launch/cluster_aws.yaml). Replay here: 3 members + BR = 4 policies, each with an SP and an XP
-# buffer; keep replay.capacity x 100 kB x 8 buffers within the replay nodes' memory.
+# buffer; keep replay.capacity x 18 kB x 8 buffers (about 19 GB; observations are stored
+# bit-packed, see BENCHMARKS.md) within the replay nodes' memory.
 name: op_pool_br
 seed: 0
 runtime: ray

@@ -131,18 +131,83 @@ STEP_FIELDS = ("obs", "legal", "action", "acting", "reward", "aux", "aux_mask", 
 """The per-step arrays of an `Episode` (leading axis T)."""
 
 
+# --------------------------------------------------------------------------
+# Bit-packed observations. HLE's canonical encoding is binary, one uint8 0/1 per bit; what
+# travels from workers and sits in replay is packed 8 bits a byte along the last axis (D =
+# 658 for full Hanabi becomes 83 bytes), and only a sampled batch is unpacked again.
+
+
+def packed_width(obs_dim: int) -> int:
+    """Bytes that `pack_obs` makes of `obs_dim` bits: ceil(D / 8)."""
+    return (int(obs_dim) + 7) // 8
+
+
+def check_binary_obs(obs: np.ndarray, where: str) -> None:
+    """Raise ValueError if `obs` (uint8) holds anything but 0 and 1, naming the first such
+    value and its index; `where` says whose observations they are ("add: Episode.obs")."""
+    if obs.size and obs.max() > 1:
+        idx = np.unravel_index(int(np.argmax(obs > 1)), obs.shape)
+        at = ", ".join(str(int(i)) for i in idx)
+        raise ValueError(f"{where}: observations must be binary (0/1, HLE's canonical encoding) to be "
+                         f"bit-packed; found value {int(obs[idx])} at index [{at}]")
+
+
+def pack_obs(obs: np.ndarray) -> np.ndarray:
+    """[..., D] binary uint8 -> [..., ceil(D / 8)] uint8, 8 bits a byte, first bit highest
+    (np.packbits order); trailing bits of the last byte are 0. Does not check the values
+    (`check_binary_obs`): packbits would silently read any nonzero byte as 1."""
+    return np.packbits(obs, axis=-1)
+
+
+def unpack_obs(bits: np.ndarray, obs_dim: int) -> np.ndarray:
+    """Inverse of `pack_obs`: [..., ceil(D / 8)] uint8 -> [..., D] uint8 of 0/1 (a new array)."""
+    if bits.shape[-1] != packed_width(obs_dim):
+        raise ValueError(f"unpack_obs: {bits.shape[-1]} bytes cannot hold D = {obs_dim} bits "
+                         f"(need {packed_width(obs_dim)})")
+    return np.unpackbits(bits, axis=-1, count=int(obs_dim))
+
+
+def _check_obs_arrays(episodes: Sequence[Episode]) -> None:
+    """Raise ValueError naming the first episode whose obs is not [T, 2, D] uint8 of episode
+    0's D (EpisodeBatch.pack's diagnosis, run only when the arrays did not concatenate)."""
+    D = None
+    for i, e in enumerate(episodes):
+        o = e.obs
+        if not isinstance(o, np.ndarray) or o.ndim != 3 or o.dtype != np.uint8:
+            raise ValueError(f"EpisodeBatch.pack: episode {i}: obs must be a [T, 2, D] uint8 array, "
+                             f"got {getattr(o, 'shape', None)} {getattr(o, 'dtype', type(o).__name__)}")
+        if D is None:
+            D = o.shape[2]
+        elif o.shape[2] != D:
+            raise ValueError(f"EpisodeBatch.pack: episode {i} has obs width D = {o.shape[2]}, "
+                             f"episode 0 has {D}")
+
+
+_PER_EPISODE = ("lengths", "colour_perm", "policy_ids", "policy_versions", "score", "is_xp", "worker")
+
+
 @dataclass
 class EpisodeBatch:
     """Episodes packed along time, one array per field: what a rollout worker sends a replay.
 
     Pickling a few large arrays is far cheaper than thousands of small ones (short games of
     small variants made per-episode transfer cost more than playing them), and the receiver
-    copies each field once instead of once per episode. `unpack` returns `Episode`s whose
-    arrays are views into this batch.
+    copies each field once instead of once per episode. Observations travel bit-packed
+    (`pack_obs`: 8x fewer bytes; they were most of the payload). `unpack` returns `Episode`s
+    with unpacked observations; their other arrays are views into this batch.
+
+    Usage (a worker sends, a replay receives)::
+
+        batch = EpisodeBatch.pack(episodes)      # concatenates, checks obs are 0/1, packs
+        replay.add_batch(batch)                  # stores the packed bits as they are
+        episodes = batch.unpack()                # Episodes again, obs [T, 2, D] uint8
     """
 
     steps: dict[str, np.ndarray]
-    """Field of STEP_FIELDS -> [sum of T, ...] the episodes' arrays concatenated along time."""
+    """Field of STEP_FIELDS -> [sum of T, ...] the episodes' arrays concatenated along time;
+    ``steps['obs']`` is bit-packed: [sum of T, 2, ceil(obs_dim / 8)] uint8 (`pack_obs`)."""
+    obs_dim: int
+    """D, the number of observation bits per seat and step (the unpacked width)."""
     lengths: np.ndarray        # [E] int64
     colour_perm: np.ndarray    # [E, 2, C] int8
     policy_ids: np.ndarray     # [E, 2] int64
@@ -153,10 +218,28 @@ class EpisodeBatch:
 
     @staticmethod
     def pack(episodes: Sequence[Episode]) -> EpisodeBatch:
+        """Concatenate `episodes` along time and bit-pack their observations, which must be
+        [T, 2, D] uint8 of 0/1 with one D (ValueError naming the episode otherwise)."""
         if not episodes:
             raise ValueError("EpisodeBatch.pack: no episodes")
+        try:
+            steps = {k: np.concatenate([getattr(e, k) for e in episodes]) for k in STEP_FIELDS}
+        except (ValueError, TypeError, AttributeError) as err:
+            _check_obs_arrays(episodes)  # names the episode if its obs are the cause
+            raise ValueError(f"EpisodeBatch.pack: step arrays do not concatenate along time ({err})") from err
+        obs = steps["obs"]
+        if obs.ndim != 3 or obs.dtype != np.uint8:
+            _check_obs_arrays(episodes)  # names the offending episode
+            raise ValueError(f"EpisodeBatch.pack: obs must be [T, 2, D] uint8, got {obs.dtype} with {obs.ndim} dims")
+        if obs.size and obs.max() > 1:  # name the episode: find it by its first bad step
+            bounds = np.cumsum([e.length for e in episodes])
+            t = int(np.flatnonzero((obs > 1).any(axis=(1, 2)))[0])
+            i = int(np.searchsorted(bounds, t, side="right"))
+            check_binary_obs(episodes[i].obs, f"EpisodeBatch.pack: episode {i} (worker "
+                             f"{episodes[i].worker}, policies {tuple(episodes[i].policy_ids)}), obs")
+        steps["obs"] = pack_obs(obs)
         return EpisodeBatch(
-            steps={k: np.concatenate([getattr(e, k) for e in episodes]) for k in STEP_FIELDS},
+            steps=steps, obs_dim=int(obs.shape[2]),
             lengths=np.array([e.length for e in episodes], np.int64),
             colour_perm=np.stack([e.colour_perm for e in episodes]),
             policy_ids=np.array([e.policy_ids for e in episodes], np.int64),
@@ -170,17 +253,18 @@ class EpisodeBatch:
 
     def copy(self) -> EpisodeBatch:
         """The same batch in freshly allocated (writable, owned) arrays."""
-        return EpisodeBatch({k: np.array(v) for k, v in self.steps.items()}, *(
-            np.array(getattr(self, f)) for f in ("lengths", "colour_perm", "policy_ids",
-                                                 "policy_versions", "score", "is_xp", "worker")))
+        return EpisodeBatch(steps={k: np.array(v) for k, v in self.steps.items()}, obs_dim=int(self.obs_dim),
+                            **{f: np.array(getattr(self, f)) for f in _PER_EPISODE})
 
     def unpack(self) -> list[Episode]:
+        """The episodes, obs unpacked to [T, 2, D] uint8 (one unpack for the whole batch)."""
+        steps = dict(self.steps, obs=unpack_obs(self.steps["obs"], self.obs_dim))
         bounds = np.concatenate([[0], np.cumsum(self.lengths)])
         out = []
         for i in range(len(self)):
             a, b = int(bounds[i]), int(bounds[i + 1])
             out.append(Episode(
-                **{k: v[a:b] for k, v in self.steps.items()}, colour_perm=self.colour_perm[i],
+                **{k: v[a:b] for k, v in steps.items()}, colour_perm=self.colour_perm[i],
                 policy_ids=(int(self.policy_ids[i, 0]), int(self.policy_ids[i, 1])),
                 policy_versions=(int(self.policy_versions[i, 0]), int(self.policy_versions[i, 1])),
                 score=int(self.score[i]), kind="xp" if self.is_xp[i] else "sp", worker=int(self.worker[i])))

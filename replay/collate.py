@@ -6,6 +6,10 @@ hold: ``mask`` False, zero observations, a legal mask with only the no-op
 (last index) set, action = the no-op, acting 0, reward 0, aux class 2
 ("other") with ``aux_mask`` False, and ``logp_mu`` 0. A network can run over
 them without NaNs; losses weight by ``mask``.
+
+The replay stores observations bit-packed (`pbt.core.pack_obs`); it passes
+``obs_dim`` and collate pads the packed bytes, then unpacks the whole batch
+once (zero bytes unpack to zero observations, so padding is unchanged).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pbt.core import Batch, Episode
+from pbt.core import Batch, Episode, packed_width, unpack_obs
 
 AUX_PAD = 2
 """Aux class written on padding steps ('other')."""
@@ -31,7 +35,7 @@ def _check_vector(x: np.ndarray | None, B: int, name: str, dtype: type, fill: fl
 
 def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray | None = None,
             indices: np.ndarray | None = None,
-            generations: np.ndarray | None = None) -> Batch:
+            generations: np.ndarray | None = None, *, obs_dim: int | None = None) -> Batch:
     """Pad `episodes` to the longest and stack them into a `Batch`.
 
     Args:
@@ -44,6 +48,9 @@ def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray 
         is_weight: [B] importance weights (default: ones).
         indices: [B] replay slots (default: -1, not from a replay).
         generations: [B] slot generations (default: -1).
+        obs_dim: None: ``episodes[b].obs`` are [T, 2, D] uint8. An int D: they are
+            bit-packed, [T, 2, ceil(D / 8)] (`pbt.core.pack_obs`), and the batch's obs
+            are unpacked to D; the result is the same as collating the unpacked episodes.
 
     Returns:
         A `Batch` with T = max episode length; see `pbt.core.Batch` for dtypes.
@@ -53,7 +60,11 @@ def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray 
         raise ValueError("collate: episodes is empty; need at least one episode")
     first = episodes[0]
     kind = first.kind
+    # D: width of the obs arrays given (bytes of packed bits when obs_dim is set)
     D, A, H = first.obs.shape[2], first.legal.shape[2], first.aux.shape[2]
+    if obs_dim is not None and D != packed_width(obs_dim):
+        raise ValueError(f"collate: packed obs of episode 0 are {D} bytes wide; obs_dim {obs_dim} "
+                         f"packs into {packed_width(obs_dim)}")
     lengths = np.empty(B, dtype=np.int64)
     train_seat = np.empty((B, 2), dtype=bool)
     policy_ids = np.empty((B, 2), dtype=np.int64)
@@ -78,7 +89,7 @@ def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray 
     T = int(lengths.max())
     noop = A - 1
 
-    obs = np.zeros((B, T, 2, D), dtype=np.uint8)           # [B, T, 2, D]
+    obs = np.zeros((B, T, 2, D), dtype=np.uint8)           # [B, T, 2, D] (D: packed bytes if obs_dim)
     legal = np.zeros((B, T, 2, A), dtype=bool)              # [B, T, 2, A]
     action = np.full((B, T, 2), noop, dtype=np.int64)       # [B, T, 2]
     acting = np.zeros((B, T), dtype=np.int64)               # [B, T]
@@ -97,6 +108,8 @@ def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray 
         aux[b, :t] = ep.aux
         aux_mask[b, :t] = ep.aux_mask
         logp_mu[b, :t] = ep.logp_mu
+    if obs_dim is not None:
+        obs = unpack_obs(obs, obs_dim)                      # [B, T, 2, obs_dim]
     mask = np.arange(T)[None, :] < lengths[:, None]         # [B, T]
 
     return Batch(

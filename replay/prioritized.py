@@ -25,6 +25,12 @@ Usage::
     sp.update_priorities(batch.indices, prios, batch.generations)
     sp.save("ckpt/replay_sp0.npz"); sp.load("ckpt/replay_sp0.npz")
 
+Observations are binary (HLE's canonical encoding) and are stored bit-packed
+along their last axis (`pbt.core.pack_obs`, 8x smaller: they were ~95% of an
+episode's bytes); `add` packs, `add_batch` stores a worker's packed bits as
+they are, and `sample` unpacks once per batch (in `collate`). Everything that
+hands out episodes (`sample`, ``buf[slot]``) gives them unpacked.
+
 Not thread-safe: one process (the learner's) adds and samples.
 """
 
@@ -39,16 +45,28 @@ from typing import Any, Literal
 import numpy as np
 
 from pbt.config import check
-from pbt.core import Batch, Episode, EpisodeBatch, EpisodeKind
+from pbt.core import (
+    Batch,
+    Episode,
+    EpisodeBatch,
+    EpisodeKind,
+    check_binary_obs,
+    pack_obs,
+    packed_width,
+    unpack_obs,
+)
 from replay.checkpoint import StateFileError, load_state, save_state
 from replay.collate import collate
 from replay.sum_tree import SumTree
 
-STATE_FORMAT = "trajedi-replay-v1"
+STATE_FORMAT = "trajedi-replay-v2"
+"""v2: ``ep_obs`` holds bit-packed observations [sum T, 2, ceil(D / 8)]."""
+_OLD_FORMATS = {"trajedi-replay-v1": "one byte per observation bit"}
 
 # Field -> (ndim, dtype) an Episode must have to be stored; the dtypes are
 # those documented in pbt.core.Episode. Checked exactly so that memory use is
-# what the docs say and a saved buffer restores bit for bit.
+# what the docs say and a saved buffer restores bit for bit. Stored records
+# have the same fields with obs bit-packed (still 3-d uint8, last axis ceil(D / 8)).
 _EPISODE_ARRAYS: dict[str, tuple[int, Any]] = {
     "obs": (3, np.uint8),
     "legal": (3, np.bool_),
@@ -72,7 +90,8 @@ class ReplayConfig:
 
     capacity: int = 16384
     """Maximum number of episodes held; the oldest is overwritten first (FIFO). Memory is
-    about 100 kB per 70-step Hanabi episode (obs dominate: T x 2 x 658 bytes)."""
+    about 17 kB per 70-step Hanabi episode: 241 bytes a step, of which the bit-packed obs
+    are 2 x 83 (unpacked they would be 2 x 658, ~97 kB an episode); see `stored_bytes`."""
     alpha: float = 0.9
     """Priority exponent: P(i) is proportional to (p_i + priority_eps)^alpha; 0 is uniform.
     R2D2 (Kapturowski et al. 2019) uses 0.9."""
@@ -126,20 +145,39 @@ def _check_raw_priorities(priorities: Any, n: int, name: str) -> np.ndarray:
     return p
 
 
-def _episodes_from_state(need: Any, size: int, cap: int) -> list[Episode | None]:
+def _stored_episodes(steps: dict[str, np.ndarray], lengths: np.ndarray, colour_perm: np.ndarray,
+                     policy_ids: np.ndarray, policy_versions: np.ndarray, score: np.ndarray,
+                     kind: np.ndarray, worker: np.ndarray) -> list[Episode]:
+    """Stored records (obs packed) of episodes concatenated along time; arrays are views."""
+    bounds = np.concatenate([[0], np.cumsum(lengths)])
+    out = []
+    for i in range(lengths.shape[0]):
+        a, b = int(bounds[i]), int(bounds[i + 1])
+        out.append(Episode(
+            **{name: arr[a:b] for name, arr in steps.items()}, colour_perm=colour_perm[i],
+            policy_ids=(int(policy_ids[i, 0]), int(policy_ids[i, 1])),
+            policy_versions=(int(policy_versions[i, 0]), int(policy_versions[i, 1])),
+            score=int(score[i]), kind=str(kind[i]), worker=int(worker[i])))  # type: ignore[arg-type]
+    return out
+
+
+def _episodes_from_state(need: Any, size: int, cap: int, obs_dim: int) -> list[Episode | None]:
     """Rebuild slots 0..size-1 from the concatenated ``ep_*`` arrays (views, no copy)."""
     lengths = np.asarray(need("ep_length"), dtype=np.int64)
     if lengths.shape != (size,) or (size and lengths.min() < 1):
         raise ReplayStateError(f"replay state: ep_length must be ({size},) positive ints, "
                                f"got shape {lengths.shape}")
-    bounds = np.concatenate([[0], np.cumsum(lengths)])
+    total = int(lengths.sum())
     steps = {}
     for name, (ndim, dtype) in _EPISODE_ARRAYS.items():
         arr = np.asarray(need(f"ep_{name}"))
-        if arr.ndim != ndim or arr.shape[0] != bounds[-1] or arr.dtype != dtype:
+        if arr.ndim != ndim or arr.shape[0] != total or arr.dtype != dtype:
             raise ReplayStateError(f"replay state: ep_{name} has shape {arr.shape} dtype "
-                                   f"{arr.dtype}; expected {ndim} dims, {bounds[-1]} steps, {np.dtype(dtype)}")
+                                   f"{arr.dtype}; expected {ndim} dims, {total} steps, {np.dtype(dtype)}")
         steps[name] = arr
+    if size and steps["obs"].shape[1:] != (2, packed_width(obs_dim)):
+        raise ReplayStateError(f"replay state: ep_obs has shape {steps['obs'].shape}; bit-packed "
+                               f"obs of D = {obs_dim} need [{total}, 2, {packed_width(obs_dim)}]")
     per_ep = {k: np.asarray(need(f"ep_{k}")) for k in
               ("colour_perm", "policy_ids", "policy_versions", "score", "worker", "kind")}
     for k, v in per_ep.items():
@@ -149,18 +187,32 @@ def _episodes_from_state(need: Any, size: int, cap: int) -> list[Episode | None]
         raise ReplayStateError(f"replay state: ep_colour_perm must be [N, 2, C] int8, got "
                                f"{per_ep['colour_perm'].shape} {per_ep['colour_perm'].dtype}")
     episodes: list[Episode | None] = [None] * cap
-    for i in range(size):
-        a, b = int(bounds[i]), int(bounds[i + 1])
-        episodes[i] = Episode(
-            **{name: arr[a:b] for name, arr in steps.items()},
-            colour_perm=per_ep["colour_perm"][i],
-            policy_ids=(int(per_ep["policy_ids"][i, 0]), int(per_ep["policy_ids"][i, 1])),
-            policy_versions=(int(per_ep["policy_versions"][i, 0]),
-                             int(per_ep["policy_versions"][i, 1])),
-            score=int(per_ep["score"][i]), kind=str(per_ep["kind"][i]),  # type: ignore[arg-type]
-            worker=int(per_ep["worker"][i]),
-        )
+    episodes[:size] = _stored_episodes(steps, lengths, **per_ep)
     return episodes
+
+
+def _check_batch_steps(batch: EpisodeBatch, total: int) -> int:
+    """Check `batch.steps` against `_EPISODE_ARRAYS` (obs bit-packed); returns obs_dim."""
+    D = batch.obs_dim
+    if isinstance(D, bool) or not isinstance(D, (int, np.integer)) or D < 1:
+        raise ValueError(f"add_batch: obs_dim must be a positive int, got {D!r}")
+    D = int(D)
+    for name, (ndim, dtype) in _EPISODE_ARRAYS.items():
+        arr = batch.steps.get(name)
+        if not isinstance(arr, np.ndarray) or arr.ndim != ndim or arr.dtype != dtype:
+            raise ValueError(f"add_batch: steps[{name!r}] must be a {ndim}-d {np.dtype(dtype)} array, "
+                             f"got {getattr(arr, 'shape', None)} {getattr(arr, 'dtype', type(arr).__name__)}")
+        if arr.shape[0] != total or (ndim >= 2 and arr.shape[1] != 2):
+            raise ValueError(f"add_batch: steps[{name!r}] has shape {arr.shape}; expected "
+                             f"[{total} (sum of lengths){', 2' if ndim >= 2 else ''}, ...]")
+    bits = batch.steps["obs"]
+    if bits.shape[2] != packed_width(D):
+        raise ValueError(f"add_batch: steps['obs'] must be bit-packed, [{total}, 2, "
+                         f"{packed_width(D)}] for obs_dim {D}; got {bits.shape}")
+    if D % 8 and np.any(bits[:, :, -1] & np.uint8((1 << (8 - D % 8)) - 1)):
+        raise ValueError(f"add_batch: steps['obs'] has bits set past obs_dim {D} (not "
+                         "EpisodeBatch.pack output, or the wrong obs_dim)")
+    return D
 
 
 class PrioritizedEpisodeReplay:
@@ -202,12 +254,24 @@ class PrioritizedEpisodeReplay:
         return self._size
 
     def __getitem__(self, slot: int) -> Episode:
-        """The episode stored in `slot` (0 <= slot < len)."""
+        """The episode stored in `slot` (0 <= slot < len), obs unpacked to [T, 2, D] (a new
+        array); its other arrays are the stored ones and must not be modified."""
         if not 0 <= slot < self._size:
             raise IndexError(f"slot {slot} out of range [0, {self._size})")
         ep = self._episodes[slot]
-        assert ep is not None
-        return ep
+        assert ep is not None and self._dims is not None
+        return dataclasses.replace(ep, obs=unpack_obs(ep.obs, self._dims[0]))
+
+    def stored_bytes(self) -> dict[str, int]:
+        """Bytes of the arrays held for slots 0..len-1, by field ('obs' is bit-packed), and
+        'total'. Counts each episode's own arrays (views into a batch by their own size)."""
+        fields = (*_STEP_FIELDS, "colour_perm")
+        out = dict.fromkeys(fields, 0)
+        for ep in self._episodes[: self._size]:
+            for k in fields:
+                out[k] += getattr(ep, k).nbytes
+        out["total"] = sum(out.values())
+        return out
 
     @property
     def max_priority(self) -> float:
@@ -266,6 +330,7 @@ class PrioritizedEpisodeReplay:
                              f"{ep.policy_ids}, {ep.policy_versions}")
         if np.any((ep.acting != 0) & (ep.acting != 1)):
             raise ValueError(f"add: Episode.acting must hold seats 0/1, got values {np.unique(ep.acting)}")
+        check_binary_obs(ep.obs, f"add: Episode.obs (worker {ep.worker}, policies {tuple(ep.policy_ids)})")
         dims = (ep.obs.shape[2], ep.legal.shape[2], ep.aux.shape[2], cp.shape[1])
         if self._dims is not None and dims != self._dims:
             raise ValueError(f"add: episode has (obs D, actions A, hand H, colours C) = {dims}, "
@@ -292,11 +357,13 @@ class PrioritizedEpisodeReplay:
             raw = float(_check_raw_priorities([priority], 1, "add: priority")[0])
             self._max_priority = max(self._max_priority, raw)
         do_copy = self.cfg.copy_on_add if copy is None else copy
-        copies = ({k: getattr(episode, k).copy() for k in (*_STEP_FIELDS, "colour_perm")}
+        copies = ({k: getattr(episode, k).copy() for k in (*_STEP_FIELDS, "colour_perm") if k != "obs"}
                   if do_copy else {})
-        # Plain-int tuples, so a restored buffer holds equal records.
+        # Packed obs are a new array either way. Plain-int tuples, so a restored buffer
+        # holds equal records.
         episode = dataclasses.replace(
-            episode, **copies, policy_ids=tuple(int(x) for x in episode.policy_ids),
+            episode, **copies, obs=pack_obs(episode.obs),
+            policy_ids=tuple(int(x) for x in episode.policy_ids),
             policy_versions=tuple(int(x) for x in episode.policy_versions),
             score=int(episode.score), worker=int(episode.worker))
         slot = self._ptr
@@ -314,8 +381,9 @@ class PrioritizedEpisodeReplay:
 
         The vectorised form of `add` for what rollout workers send: one copy of each field
         (unless `copy` is False: the caller hands over arrays it owns and will not modify),
-        one sum-tree update, and the checks of `add` done on the packed arrays. New episodes
-        get the running max priority (`ReplayConfig.insert_with_max_priority`).
+        one sum-tree update, and the checks of `add` done on the packed arrays. The bit-packed
+        obs are stored as they are (never unpacked; `EpisodeBatch.pack` checked they were
+        0/1). New episodes get the running max priority (`ReplayConfig.insert_with_max_priority`).
         """
         if not isinstance(batch, EpisodeBatch):
             raise TypeError(f"add_batch: expected a pbt.core.EpisodeBatch, got {type(batch).__name__}")
@@ -326,14 +394,7 @@ class PrioritizedEpisodeReplay:
         total = int(lengths.sum())
         if lengths.min() < 1:
             raise ValueError("add_batch: every episode needs at least one step")
-        for name, (ndim, dtype) in _EPISODE_ARRAYS.items():
-            arr = batch.steps.get(name)
-            if not isinstance(arr, np.ndarray) or arr.ndim != ndim or arr.dtype != dtype:
-                raise ValueError(f"add_batch: steps[{name!r}] must be a {ndim}-d {np.dtype(dtype)} array, "
-                                 f"got {getattr(arr, 'shape', None)} {getattr(arr, 'dtype', type(arr).__name__)}")
-            if arr.shape[0] != total or (ndim >= 2 and arr.shape[1] != 2):
-                raise ValueError(f"add_batch: steps[{name!r}] has shape {arr.shape}; expected "
-                                 f"[{total} (sum of lengths){', 2' if ndim >= 2 else ''}, ...]")
+        D = _check_batch_steps(batch, total)
         cp = batch.colour_perm
         if cp.ndim != 3 or cp.shape[:2] != (E, 2) or cp.dtype != np.int8:
             raise ValueError(f"add_batch: colour_perm must be [{E}, 2, C] int8, got {cp.shape} {cp.dtype}")
@@ -350,11 +411,14 @@ class PrioritizedEpisodeReplay:
         if self.owner is not None and not np.all((ids == self.owner).any(axis=1)):
             raise ValueError(f"add_batch: owner {self.owner} controlled no seat of some episodes")
         s = batch.steps
-        dims = (s["obs"].shape[2], s["legal"].shape[2], s["aux"].shape[2], cp.shape[2])
+        dims = (D, s["legal"].shape[2], s["aux"].shape[2], cp.shape[2])
         if self._dims is not None and dims != self._dims:
             raise ValueError(f"add_batch: episodes have (obs D, actions A, hand H, colours C) = {dims}, "
                              f"the buffer holds {self._dims}")
-        episodes = (batch.copy() if copy else batch).unpack()
+        src = batch.copy() if copy else batch
+        episodes = _stored_episodes(
+            {k: src.steps[k] for k in _STEP_FIELDS}, lengths, src.colour_perm, src.policy_ids,
+            src.policy_versions, src.score, np.where(src.is_xp, "xp", "sp"), src.worker)
         raw = self._max_priority if self.cfg.insert_with_max_priority else self.cfg.initial_priority
         slots = (self._ptr + np.arange(E)) % self.cfg.capacity
         for slot, ep in zip(slots.tolist(), episodes, strict=True):
@@ -408,8 +472,9 @@ class PrioritizedEpisodeReplay:
                 raise ValueError("sample: learner_id is required for a buffer without an owner")
             learner_id = self.owner
         slots, gens, w = self.sample_indices(batch_size)
+        assert self._dims is not None
         return collate([self._episodes[s] for s in slots], learner_id, is_weight=w,  # type: ignore[misc]
-                       indices=slots, generations=gens)
+                       indices=slots, generations=gens, obs_dim=self._dims[0])
 
     # ------------------------------------------------------------------ priorities
 
@@ -457,7 +522,8 @@ class PrioritizedEpisodeReplay:
         """Everything needed to continue exactly: flat dict of numpy arrays and python scalars.
 
         Episodes in slots 0..len-1 are concatenated along time (``ep_obs``
-        [sum T, 2, D], ...; ``ep_length`` [N] splits them); the numpy
+        [sum T, 2, ceil(D / 8)] bit-packed, ``ep_legal`` [sum T, 2, A], ...;
+        ``ep_length`` [N] splits them; ``dims`` holds (D, A, H, C)); the numpy
         Generator state is a JSON string. Safe for ``np.savez`` (no pickle).
         """
         eps = [self._episodes[i] for i in range(self._size)]
@@ -482,7 +548,7 @@ class PrioritizedEpisodeReplay:
             "ep_worker": np.array([e.worker for e in eps], np.int64),  # type: ignore[union-attr]
             "ep_kind": np.array([e.kind for e in eps], dtype="<U2"),  # type: ignore[union-attr]
         }
-        trailing = {"obs": (2, D), "legal": (2, A), "action": (2,), "acting": (), "reward": (),
+        trailing = {"obs": (2, packed_width(D)), "legal": (2, A), "action": (2,), "acting": (), "reward": (),
                     "aux": (2, H), "aux_mask": (2, H), "logp_mu": ()}
         for name, (_, dtype) in _EPISODE_ARRAYS.items():
             state[f"ep_{name}"] = (np.concatenate([getattr(e, name) for e in eps]) if eps
@@ -501,8 +567,13 @@ class PrioritizedEpisodeReplay:
                 raise ReplayStateError(f"replay state: missing key {key!r}")
             return state[key]
 
-        if need("format") != STATE_FORMAT:
-            raise ReplayStateError(f"replay state: format {state['format']!r}, expected {STATE_FORMAT!r}")
+        fmt = need("format")
+        if fmt in _OLD_FORMATS:
+            raise ReplayStateError(f"replay state: format {fmt!r} is from an older version of this code "
+                                   f"({_OLD_FORMATS[fmt]}); this version reads {STATE_FORMAT!r} "
+                                   "(bit-packed observations) and does not convert old replay states")
+        if fmt != STATE_FORMAT:
+            raise ReplayStateError(f"replay state: format {fmt!r}, expected {STATE_FORMAT!r}")
         for key in ("capacity", "alpha", "priority_eps"):
             if need(key) != getattr(self.cfg, key):
                 raise ReplayStateError(f"replay state: {key} is {state[key]!r} in the state but "
@@ -530,9 +601,13 @@ class PrioritizedEpisodeReplay:
         except (TypeError, ValueError, KeyError) as err:
             raise ReplayStateError(f"replay state: bad rng_state ({err})") from err
         dims_arr = np.asarray(need("dims"), dtype=np.int64)
+        if dims_arr.shape != (4,):
+            raise ReplayStateError(f"replay state: dims must be (D, A, H, C), got shape {dims_arr.shape}")
         dims = None if dims_arr[0] < 0 else tuple(int(x) for x in dims_arr)
+        if size and dims is None:
+            raise ReplayStateError(f"replay state: {size} episodes but no dims")
 
-        episodes = _episodes_from_state(need, size, cap)
+        episodes = _episodes_from_state(need, size, cap, dims[0] if dims is not None else 0)
         max_priority = float(need("max_priority"))
         num_added, num_sampled = int(need("num_added")), int(need("num_sampled"))
         # All checks passed: commit.

@@ -51,10 +51,18 @@ def test_add_batch_equals_sequential_adds(capacity, n):
 
 def test_add_batch_copies_unless_told_and_checks_the_batch():
     buf = PrioritizedEpisodeReplay(ReplayConfig(capacity=10), seed=0, kind="sp", owner=0)
-    batch = EpisodeBatch.pack(_episodes(3))
+    eps = _episodes(3)
+    batch = EpisodeBatch.pack(eps)
     buf.add_batch(batch)
-    batch.steps["obs"][:] = 7  # the buffer owns its copy
-    assert not (buf[0].obs == 7).all()
+    for arr in batch.steps.values():  # the buffer owns its copy: overwriting the batch's
+        arr[...] = np.ones_like(arr)  # arrays (packed obs bits included) changes nothing
+    for slot, ep in enumerate(eps):
+        _same(buf[slot], ep)
+    shared = PrioritizedEpisodeReplay(ReplayConfig(capacity=10), seed=0, kind="sp", owner=0)
+    batch = EpisodeBatch.pack(eps)
+    shared.add_batch(batch, copy=False)  # told the arrays are its own: no copy, so they show
+    batch.steps["reward"][...] = 5.0
+    assert (shared[0].reward == 5.0).all()
     with pytest.raises(ValueError, match="'sp' buffer"):
         buf.add_batch(EpisodeBatch.pack(_episodes(2, "xp", (0, 1))))
     with pytest.raises(ValueError, match="owner 0"):

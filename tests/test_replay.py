@@ -1,4 +1,5 @@
-"""Prioritized episode replay: sum tree, sampling law, IS weights, priorities, state, collate."""
+"""Prioritized episode replay: sum tree, sampling law, IS weights, priorities, state, collate,
+bit-packed observations."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import pytest
 from helpers import make_episode
 
 from pbt.config import ConfigError, field_docs, from_dict
+from pbt.core import EpisodeBatch, pack_obs, packed_width, unpack_obs
 from replay import (
     PrioritizedEpisodeReplay,
     ReplayConfig,
@@ -20,6 +22,7 @@ from replay import (
     StateFileError,
     SumTree,
     collate,
+    save_state,
 )
 
 # ----------------------------------------------------------------------------- references
@@ -554,3 +557,159 @@ def test_config_is_validated_and_documented():
     docs = field_docs(ReplayConfig)
     assert set(docs) == {f.name for f in dataclasses.fields(ReplayConfig)}
     assert from_dict(ReplayConfig, {"alpha": 0.9, "beta": 0.6}) == ReplayConfig()
+
+
+# ----------------------------------------------------------------------------- bit-packed obs
+
+
+def ref_pack(obs):
+    """Plain loop: byte j of a row holds bits 8j .. 8j+7, the first in the highest place."""
+    *lead, D = obs.shape
+    flat = obs.reshape(-1, D)
+    out = np.zeros((flat.shape[0], (D + 7) // 8), np.uint8)
+    for r in range(flat.shape[0]):
+        for d in range(D):
+            if flat[r, d]:
+                out[r, d // 8] |= 1 << (7 - d % 8)
+    return out.reshape(*lead, -1)
+
+
+def ref_pad_obs(episodes, T):
+    """Plain loop: episode b's obs in rows :T_b, zeros after."""
+    D = episodes[0].obs.shape[2]
+    out = np.zeros((len(episodes), T, 2, D), np.uint8)
+    for b, ep in enumerate(episodes):
+        for t in range(ep.length):
+            for s in range(2):
+                out[b, t, s] = ep.obs[t, s]
+    return out
+
+
+@pytest.mark.parametrize("D", [1, 7, 8, 9, 658])
+def test_pack_unpack_round_trip_vs_loop(D):
+    rng = np.random.default_rng(D)
+    obs = rng.integers(0, 2, (6, 2, D), dtype=np.uint8)
+    obs[0] = 0
+    obs[1] = 1
+    bits = pack_obs(obs)
+    assert bits.dtype == np.uint8 and bits.shape == (6, 2, packed_width(D)) == (6, 2, -(-D // 8))
+    assert np.array_equal(bits, ref_pack(obs))
+    back = unpack_obs(bits, D)
+    assert back.dtype == np.uint8 and np.array_equal(back, obs)
+    # through an EpisodeBatch: the obs travel packed and come back equal
+    eps = [make_episode(int(rng.integers(1, 6)), obs_dim=D, rng=rng) for _ in range(4)]
+    batch = EpisodeBatch.pack(eps)
+    assert batch.obs_dim == D
+    assert np.array_equal(batch.steps["obs"], ref_pack(np.concatenate([e.obs for e in eps])))
+    for e, u in zip(eps, batch.copy().unpack(), strict=True):
+        assert u.obs.dtype == np.uint8 and np.array_equal(u.obs, e.obs)
+    with pytest.raises(ValueError, match="cannot hold"):
+        unpack_obs(bits, D + 8)
+
+
+@pytest.mark.parametrize("D", [9, 658])
+def test_sample_equals_collate_of_unpacked_episodes(D):
+    rng = np.random.default_rng(D)
+    cap = 7
+    buf = PrioritizedEpisodeReplay(ReplayConfig(capacity=cap), seed=3, kind="sp", owner=0)
+    slots: dict[int, object] = {}
+    singles = [make_episode(int(rng.integers(1, 9)), obs_dim=D, rng=rng) for _ in range(4)]
+    for ep in singles:
+        slots[buf.add(ep)] = ep
+    packed = [make_episode(int(rng.integers(1, 9)), obs_dim=D, rng=rng) for _ in range(5)]
+    for s, ep in zip(buf.add_batch(EpisodeBatch.pack(packed)).tolist(), packed, strict=True):
+        slots[s] = ep  # FIFO: overwrites slots 0 and 1
+    for s, ep in slots.items():
+        assert np.array_equal(buf[s].obs, ep.obs)
+    twin = PrioritizedEpisodeReplay(ReplayConfig(capacity=cap), seed=3, kind="sp", owner=0)
+    twin.load_state_dict(buf.state_dict())
+    for _ in range(3):
+        batch = buf.sample(6)
+        idx, gens, w = twin.sample_indices(6)
+        originals = [slots[int(s)] for s in idx]
+        assert_batches_equal(batch, collate(originals, 0, is_weight=w, indices=idx, generations=gens))
+        assert np.array_equal(batch.obs, ref_pad_obs(originals, batch.obs.shape[1]))
+        ref_collate_check(batch, originals, 0)
+
+
+def test_collate_packed_equals_collate_unpacked():
+    rng = np.random.default_rng(4)
+    eps = [make_episode(T, obs_dim=13, rng=rng) for T in (3, 7, 1)]
+    records = [dataclasses.replace(e, obs=pack_obs(e.obs)) for e in eps]
+    assert_batches_equal(collate(records, 0, obs_dim=13), collate(eps, 0))
+    with pytest.raises(ValueError, match="obs_dim 20 packs into 3"):
+        collate(records, 0, obs_dim=20)
+
+
+def test_stored_obs_are_packed():
+    rng = np.random.default_rng(5)
+    buf = PrioritizedEpisodeReplay(ReplayConfig(capacity=8), seed=0)
+    eps = [make_episode(int(rng.integers(1, 9)), obs_dim=658, rng=rng) for _ in range(3)]
+    for ep in eps:
+        buf.add(ep)
+    buf.add_batch(EpisodeBatch.pack(eps))
+    steps = 2 * sum(e.length for e in eps)
+    nbytes = buf.stored_bytes()
+    assert nbytes["obs"] == steps * 2 * 83  # not 2 x 658 a step
+    assert nbytes["legal"] == steps * 2 * 7 and nbytes["total"] == sum(
+        v for k, v in nbytes.items() if k != "total")
+    state = buf.state_dict()
+    assert state["dims"][0] == 658 and state["ep_obs"].shape == (steps, 2, 83)
+    assert np.array_equal(state["ep_obs"], ref_pack(np.concatenate([e.obs for e in eps + eps])))
+
+
+def test_non_binary_obs_are_rejected():
+    rng = np.random.default_rng(6)
+    buf = PrioritizedEpisodeReplay(ReplayConfig(capacity=8), seed=0)
+    buf.add(make_episode(3, obs_dim=9, rng=rng))
+    before = buf.state_dict()
+    bad = make_episode(4, obs_dim=9, rng=rng)
+    bad.obs[2, 1, 5] = 7
+    with pytest.raises(ValueError, match=r"add: Episode.obs .*binary.*value 7 at index \[2, 1, 5\]"):
+        buf.add(bad)
+    eps = [make_episode(int(rng.integers(1, 5)), obs_dim=9, rng=rng) for _ in range(4)]
+    eps[2].obs[0, 0, 8] = 2
+    with pytest.raises(ValueError, match=r"EpisodeBatch.pack: episode 2 .*value 2 at index \[0, 0, 8\]"):
+        EpisodeBatch.pack(eps)
+    eps[2].obs[0, 0, 8] = 1
+    with pytest.raises(ValueError, match="episode 1 has obs width D = 10"):
+        EpisodeBatch.pack([eps[0], make_episode(2, obs_dim=10, rng=rng)])
+    with pytest.raises(ValueError, match="episode 0: obs must be a .* uint8"):
+        EpisodeBatch.pack([dataclasses.replace(eps[0], obs=eps[0].obs.astype(np.int64))])
+    with pytest.raises(ValueError, match="step arrays do not concatenate"):
+        EpisodeBatch.pack([eps[0], make_episode(2, obs_dim=9, num_actions=8, rng=rng)])
+    # add_batch gets bits: it refuses what EpisodeBatch.pack cannot have made
+    batch = EpisodeBatch.pack(eps)
+    batch.steps["obs"][1, 0, -1] |= 1  # bit 15 of a D = 9 row
+    with pytest.raises(ValueError, match="bits set past obs_dim 9"):
+        buf.add_batch(batch)
+    batch = EpisodeBatch.pack(eps)
+    batch.steps["obs"] = unpack_obs(batch.steps["obs"], 9)  # someone forgot to pack
+    with pytest.raises(ValueError, match=r"must be bit-packed, \[\d+, 2, 2\] for obs_dim 9"):
+        buf.add_batch(batch)
+    batch = EpisodeBatch.pack(eps)
+    batch.obs_dim = 0
+    with pytest.raises(ValueError, match="obs_dim must be a positive int"):
+        buf.add_batch(batch)
+    assert_states_equal(buf.state_dict(), before)
+
+
+def test_old_format_state_is_refused(tmp_path):
+    buf = exercised_buffer()
+    state = buf.state_dict()
+    # what a v1 buffer wrote: one byte per observation bit
+    old = dict(state, format="trajedi-replay-v1",
+               ep_obs=unpack_obs(state["ep_obs"], int(state["dims"][0])))
+    target = make_buffer(capacity=6, n=2)
+    snapshot = target.state_dict()
+    with pytest.raises(ReplayStateError, match="'trajedi-replay-v1' is from an older version"):
+        target.load_state_dict(old)
+    save_state(tmp_path / "v1.npz", old)
+    with pytest.raises(StateFileError, match="older version"):
+        target.load(tmp_path / "v1.npz")
+    assert_states_equal(target.state_dict(), snapshot)
+    with pytest.raises(ReplayStateError, match="format 'something-else', expected 'trajedi-replay-v2'"):
+        target.load_state_dict(dict(state, format="something-else"))
+    bad_width = dict(state, ep_obs=np.zeros((*state["ep_obs"].shape[:2], 3), np.uint8))
+    with pytest.raises(ReplayStateError, match="bit-packed obs of D = 12 need"):
+        target.load_state_dict(bad_width)
