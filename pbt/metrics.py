@@ -100,8 +100,6 @@ class RunMetrics:
         self._line_rates = RateMeter()
         self.perf: dict[str, float] = {}
         """perf/* rates of the latest TensorBoard tick; {} when it could not measure one."""
-        self.steps_per_s = 0.0
-        self.updates_per_s = 0.0
 
     def name(self, pid: int) -> str:
         return policy_name(pid, self.n)
@@ -134,15 +132,13 @@ class RunMetrics:
         self._line_rates.mark(now, counts)
 
     def rates(self, coord: Coordinator, now: float | None = None, force: bool = False) -> None:
-        """The TensorBoard tick's rates into `perf` (and `steps_per_s`, `updates_per_s`).
+        """The TensorBoard tick's rates into `perf`.
 
         `force`: an off-schedule tick (the end of the run): a counter that has not moved since
         the previous tick gets no rate rather than a 0 for the time spent evaluating."""
         now = time.monotonic() if now is None else now
         rates = self._tb_rates.tick(now, _counts(coord), skip_unchanged=force)
         self.perf = {f"perf/{k}_per_s": v for k, v in rates.items()}
-        self.steps_per_s = rates.get("env_steps", self.steps_per_s)
-        self.updates_per_s = rates.get("learner_updates", self.updates_per_s)
 
     def mean_sp(self) -> float:
         vals = [np.mean(d) for d in self.sp_scores.values() if d]

@@ -532,28 +532,29 @@ class RayRunner(RunnerBase):
         self.coord.record_publish(pid, ray.get(actor.publish.remote(), timeout=self.cfg.ray.call_timeout_s))
         self.log(f"learner {name} died ({reason}); rebuilt from {src} at update {self.coord.updates[pid]}")
 
-    def _rebuild_dead_replays(self) -> list[int]:
-        """Ping every replay actor; rebuild the dead ones (from the last checkpoint). Returns
-        the policy ids whose replay was rebuilt."""
-        dead = []
-        for pid, actor in list(self.replays.items()):
+    def _dead(self, actors: dict[int, Any]) -> list[int]:
+        """Ids of the actors that do not answer a ping (all pinged at once, one timeout)."""
+        refs = {a.pid.remote(): pid for pid, a in actors.items()}
+        ready, pending = ray.wait(list(refs), num_returns=len(refs), timeout=self.cfg.ray.call_timeout_s)
+        dead = [refs[r] for r in pending]
+        for r in ready:
             try:
-                ray.get(actor.counts.remote(), timeout=self.cfg.ray.call_timeout_s)
-            except (RayActorError, GetTimeoutError):
-                dead.append(pid)
+                ray.get(r)
+            except RayActorError:
+                dead.append(refs[r])
+        return sorted(dead)
+
+    def _rebuild_dead_replays(self) -> list[int]:
+        """Rebuild the replay actors that are dead (from the last checkpoint); their ids."""
+        dead = self._dead(self.replays)
         for pid in dead:
             self._rebuild_replay(pid)
         return dead
 
     def _rebuild_dead_learners(self) -> list[int]:
-        """Ping every learner (idle ones too: a BR waiting for staleness may have died unseen);
-        rebuild the dead ones from the last checkpoint."""
-        dead = []
-        for pid, actor in list(self.learners.items()):
-            try:
-                ray.get(actor.num_updates.remote(), timeout=self.cfg.ray.call_timeout_s)
-            except (RayActorError, GetTimeoutError):
-                dead.append(pid)
+        """Rebuild the learners that are dead, idle ones too (a BR waiting for staleness may
+        have died unseen), from the last checkpoint; their ids."""
+        dead = self._dead(self.learners)
         for pid in dead:
             self._rebuild_learner(pid, reason="found dead")
         return dead
