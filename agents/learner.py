@@ -17,6 +17,11 @@ TD loss, so it carries the gradient), the others are their latest snapshots
 (no gradient), evaluated in one batched pass or one by one
 (`LearnerConfig.member_eval`) and cached by snapshot version.
 
+With the reward guard on (`TrajediConfig.guard`, agents/guard.py), alpha is
+replaced by alpha_eff = alpha / (1 + lambda_i) (or the 'gate' variant), which
+keeps member i's SP score above (1 - tolerance) times its own best so far;
+the guard observes the mean score of each SP batch (`sp_return`).
+
 Prioritized replay's importance weights (``Batch.is_weight``) scale each
 episode's TD term and enter the TrajeDi surrogate as its ``sample_weight``;
 the aux term (supervised) is not reweighted. Our choice.
@@ -40,6 +45,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import torch
 
+from agents.guard import RewardGuard, TrajediGuardConfig
 from agents.losses import aux_loss, double_q_bootstrap, n_step_targets, sequence_priorities, td_loss
 from agents.r2d2 import NetworkConfig, RecurrentQNet, StackedQNets, network_meta, policy_log_probs
 from pbt.config import check, to_dict
@@ -52,7 +58,7 @@ warnings.filterwarnings("ignore", message="The given NumPy array is not writable
 
 @dataclass
 class TrajediConfig:
-    """The TrajeDi diversity term of a member's loss (pbt/trajedi.py, DESIGN.md sections 1-3)."""
+    """The TrajeDi diversity term of a member's loss (pbt/trajedi.py, docs/design.md §2-§8)."""
 
     alpha: float = 0.0
     """Weight of the TrajeDi surrogate in the loss (eq. 7's alpha); 0 turns the term off."""
@@ -60,23 +66,25 @@ class TrajediConfig:
     """Action discount of the local action kernel (eq. 4, exponent gamma^|t - t'|), in [0, 1];
     1 = whole-trajectory JSD, 0 = per-action JSD. Our choice (the paper gives no Hanabi value)."""
     estimator: Literal["tangent", "exact"] = "tangent"
-    """'tangent': the paper's eq. 6; 'exact': the exact gradient of DESIGN.md section 2b."""
+    """'tangent': the paper's eq. 6 (docs/design.md §4); 'exact': the exact gradient of eq. 5
+    from the member's own games (docs/design.md §6)."""
     include_score_term: bool = False
-    """'tangent' only. False = eq. 6 exactly as printed in the paper, the default every existing
-    config and measured result uses. Eq. 6 drops (1/n) E_{pi_i}[(1/T) sum_t grad log delta_i,t],
-    which is zero when every game has the same length T (or gamma = 1) but not in expectation
-    when T(tau) varies and gamma < 1, as Hanabi game lengths do: False is then biased.
-    True = keep that term: unbiased for grad JSD~_gamma on variable-length games
-    (pbt/trajedi.py `trajedi_surrogate`)."""
+    """'tangent' only. False = eq. 6 as printed (the default of every shipped config). Eq. 6
+    drops a term that is zero for equal-length games or gamma = 1, but not when lengths vary
+    and gamma < 1 (Hanabi); True keeps it, unbiased for the tangent bound's gradient
+    (docs/design.md §5)."""
     is_level: Literal["trajectory", "local"] = "local"
     """Off-policy importance weights: 'trajectory' = pi_i(tau) / mu(tau); 'local' = the
-    gamma-kernel version rho_t (DESIGN.md section 3). Our choice."""
+    gamma-kernel version rho_t (docs/design.md §7). Our choice."""
     is_clip: float | None = 1.0
     """Truncation bound of the importance weights (null: no truncation, unbiased but wild);
     1.0 follows V-trace's rho-bar (Espeholt et al. 2018)."""
     monitor: bool = False
     """Compute and log the JSD estimate even when alpha = 0 (costs the other members'
     forward passes): lets unregularised baseline pools report their diversity too."""
+    guard: TrajediGuardConfig = field(default_factory=TrajediGuardConfig)
+    """Reward guard on the weight (agents/guard.py): alpha_eff = alpha / (1 + lambda_i) keeps
+    member i's return J_i >= (1 - tolerance) J_ref; off by default (the weight is alpha)."""
 
     def __post_init__(self) -> None:
         check(self.alpha >= 0.0, "alpha", f"must be >= 0, got {self.alpha}")
@@ -86,6 +94,9 @@ class TrajediConfig:
               f"estimator {self.estimator!r}")
         check(self.is_clip is None or self.is_clip > 0.0, "is_clip",
               f"must be > 0 or null, got {self.is_clip}")
+        check(self.guard.mode == "off" or self.alpha > 0.0, "guard.mode",
+              f"{self.guard.mode!r} guards the TrajeDi weight, which is off (alpha = 0); "
+              "set alpha > 0 or guard.mode: off")
 
 
 @dataclass
@@ -140,8 +151,15 @@ class LearnerConfig:
         check(self.aux_weight >= 0.0, "aux_weight", f"must be >= 0, got {self.aux_weight}")
         check(self.temperature > 0.0, "temperature", f"must be > 0, got {self.temperature}")
         check(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
-        check(self.device == "cpu" or self.device.startswith("cuda"), "device",
-              f"must be 'cpu' or 'cuda[:k]', got {self.device!r}")
+        # parsed the way the learner will (torch.device), so 'gpu0' or 'cuda:x' fail here, not
+        # in the learner's constructor; whether this machine has the device is checked before
+        # a run starts (pbt.preflight.check_devices), not here: a config may be for another host
+        try:
+            kind = torch.device(self.device).type
+        except (RuntimeError, TypeError, ValueError):
+            kind = None
+        check(kind in ("cpu", "cuda"), "device",
+              f"must be 'cpu' or 'cuda[:k]' (a torch device string), got {self.device!r}")
 
 
 @dataclass
@@ -157,7 +175,7 @@ class _Seqs:
     weight: torch.Tensor     # [K] IS weight of the sequence's episode
     aux: torch.Tensor        # [T, K, H] int64
     aux_mask: torch.Tensor   # [T, K, H] bool
-    cols: np.ndarray         # [K] index into the 2B (b, s) columns
+    cols: torch.Tensor       # [K] int64 index into the 2B (b, s) columns (on the device)
     all_seats: bool
 
 
@@ -189,6 +207,13 @@ class R2D2Learner:
         self.num_updates = 0
         self._member_nets: dict[int, tuple[int, RecurrentQNet]] = {}
         self._stacked: tuple[tuple[tuple[int, int], ...], StackedQNets] | None = None
+        # pinned host buffers of the batch transfer, one per batch kind, and the event that
+        # marks the last copy out of each (accelerators only; see `_device_arrays`)
+        self._pinned: dict[str, tuple[torch.Tensor, Any]] = {}
+        # The reward guard of the TrajeDi weight (members with the term on, guard mode not 'off').
+        self.guard: RewardGuard | None = None
+        if self.trajedi_on and cfg.trajedi.guard.mode != "off":
+            self.guard = RewardGuard(cfg.trajedi.guard, cfg.trajedi.alpha)
 
     # ------------------------------------------------------------------ public
 
@@ -208,7 +233,9 @@ class R2D2Learner:
         target_synced; with TrajeDi: trajedi_loss, jsd, jsd_tangent, is_mean,
         is_max, is_ess (after truncation), is_ess_unclipped (before),
         is_clipped_frac, log_ratio_mean and log_ratio_max (of log pi_hat(tau) /
-        pi_i(tau); see `pbt.trajedi.trajedi_surrogate`); "sp_priorities" /
+        pi_i(tau); see `pbt.trajedi.trajedi_surrogate`); with the reward guard on
+        (`TrajediConfig.guard`) and an SP batch: alpha_eff (the weight used), guard_slack,
+        guard_lambda, guard_reference, guard_estimate (agents/guard.py); "sp_priorities" /
         "xp_priorities" ([B] float64 numpy) for each batch given.
         """
         if sp_batch is None and xp_batch is None:
@@ -218,33 +245,34 @@ class R2D2Learner:
         self.net.train()
         total = torch.zeros((), device=self.device)
         out: dict[str, Any] = {}
-        td_sum = aux_sum = 0.0
-        q_sum, q_count, acc_hits, acc_count = 0.0, 0, 0.0, 0
+        # Everything read back from the device this update (priorities and logged scalars) is
+        # gathered here and comes back in one transfer at the end: no other host-device sync.
+        prios: dict[str, torch.Tensor] = {}
+        logs: list[tuple[str, torch.Tensor]] = []
         for name, batch in (("sp", sp_batch), ("xp", xp_batch)):
             if batch is None:
                 continue
-            self._check_batch(batch, name)
-            seqs = self._sequences(batch, all_seats=(name == "sp" and with_trajedi))
+            trajedi_batch = name == "sp" and with_trajedi
+            self._check_batch(batch, name, weights=trajedi_batch)
+            seqs, dev = self._sequences(batch, all_seats=trajedi_batch, name=name)
             q, aux_logits, _ = self.net(seqs.obs, seqs.legal)  # [T, K, A]
             td, td_x = self._td_terms(seqs, q)
             total = total + td
-            td_sum += float(td.detach())
             q_taken = q.detach().gather(-1, seqs.action[..., None]).squeeze(-1)
-            q_sum += float((q_taken * seqs.train).sum())
-            q_count += int(seqs.train.sum())
-            out[f"{name}_priorities"] = self._priorities(batch, seqs, td_x["td_abs"])
+            logs += [("td", td.detach()), ("q_sum", (q_taken * seqs.train).sum()),
+                     ("q_count", seqs.train.sum())]
+            prios[name] = self._priorities(batch, seqs, td_x["td_abs"])
             if aux_logits is not None and self.cfg.aux_weight > 0.0:
-                al, ax = aux_loss(aux_logits, seqs.aux, seqs.aux_mask)
+                al, ax = aux_loss(aux_logits, seqs.aux, seqs.aux_mask, sync=False)
                 total = total + self.cfg.aux_weight * al
-                aux_sum += float(al.detach())
-                acc_hits += (ax["aux_acc"] * ax["aux_count"]) if ax["aux_count"] else 0.0
-                acc_count += ax["aux_count"]
-            if name == "sp" and with_trajedi:
-                tl, tx = self._trajedi_term(batch, seqs, q, members)
+                logs += [("aux", al.detach()), ("aux_correct", ax["aux_correct"]),
+                         ("aux_count", ax["aux_count"])]
+            if trajedi_batch:
+                tl, tx = self._trajedi_term(dev, seqs, q, members)
                 if self.trajedi_on:
-                    total = total + self.cfg.trajedi.alpha * tl
-                out["trajedi_loss"] = float(tl.detach())
-                out.update({k: float(v) for k, v in tx.items() if _is_scalar(v)})
+                    total = total + self._trajedi_weight(batch, out) * tl
+                logs.append(("trajedi_loss", tl.detach()))
+                logs += [(k, v) for k, v in tx.items() if _is_scalar(v)]
         self.opt.zero_grad(set_to_none=True)
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.max_grad_norm)
@@ -253,12 +281,12 @@ class R2D2Learner:
         synced = self.num_updates % self.cfg.target_sync == 0
         if synced:
             self.target.load_state_dict(self.net.state_dict())
-        out.update({
-            "loss": float(total.detach()), "td_loss": td_sum, "aux_loss": aux_sum,
-            "aux_acc": acc_hits / acc_count if acc_count else float("nan"),
-            "q_mean": q_sum / max(q_count, 1), "grad_norm": float(grad_norm),
-            "num_updates": self.num_updates, "target_synced": synced,
-        })
+        logs += [("loss", total.detach()), ("grad_norm", grad_norm)]
+        host_prios, values = _read_back(prios, logs)
+        for name, pri in host_prios.items():
+            out[f"{name}_priorities"] = pri
+        out.update(_logged_scalars(values))
+        out.update({"num_updates": self.num_updates, "target_synced": synced})
         return out
 
     def snapshot(self) -> Snapshot:
@@ -276,6 +304,7 @@ class R2D2Learner:
             "net": cpu(self.net.state_dict()), "target": cpu(self.target.state_dict()),
             "opt": _to_cpu(self.opt.state_dict()), "num_updates": self.num_updates,
             "generator": self.generator.get_state(),
+            **({"guard": self.guard.state_dict()} if self.guard is not None else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -291,11 +320,37 @@ class R2D2Learner:
         self.opt.load_state_dict(state["opt"])
         self.num_updates = int(state["num_updates"])
         self.generator.set_state(state["generator"])
+        if (self.guard is None) != ("guard" not in state):
+            raise ValueError("load_state_dict: " + ("the state has no reward-guard state, this "
+                             "learner's guard is on" if self.guard is not None else "the state "
+                             "holds reward-guard state, this learner's guard is off"))
+        if self.guard is not None:
+            self.guard.load_state_dict(state["guard"])
 
     # ---------------------------------------------------------------- internals
 
-    def _check_batch(self, batch: Batch, name: str) -> None:
-        """Shapes, policy ids and legality of the taken moves; ValueError naming the field."""
+    def _trajedi_weight(self, sp_batch: Batch, out: dict[str, Any]) -> float:
+        """The TrajeDi weight of this update: alpha, or with the reward guard alpha_eff.
+
+        The guard observes `sp_return(sp_batch)`, this member's return on the SP games it just
+        sampled. Those games were played by the acting policy mu (an older snapshot, with
+        exploration, some of them several snapshots old in replay), so the estimate lags the
+        current policy a little and includes exploration. That is acceptable here: the guard
+        is slow by design (an EMA over ~1 / (1 - ema) updates, lambda moving by lr x slack per
+        update), so a lag of a few snapshots is small against its own time scale, and the
+        reference is formed from the same kind of data, so the lag largely cancels in the slack.
+        """
+        if self.guard is None:
+            return self.cfg.trajedi.alpha
+        g = self.guard.update(sp_return(sp_batch))
+        out.update({"alpha_eff": g.weight, "guard_slack": g.slack, "guard_lambda": g.lam,
+                    "guard_reference": g.reference, "guard_estimate": g.estimate})
+        return g.weight
+
+    def _check_batch(self, batch: Batch, name: str, weights: bool = False) -> None:
+        """Shapes, policy ids and legality of the taken moves; with `weights` (a batch the
+        TrajeDi term reads) also the values `trajedi_surrogate` requires of its sample weights,
+        checked here on the host so the device copy needs no check. ValueError naming the field."""
         n = self.net
         B, T = batch.mask.shape
         expect = {"obs": (B, T, 2, n.obs_dim), "legal": (B, T, 2, n.num_actions),
@@ -328,33 +383,88 @@ class R2D2Learner:
             b, t, s = np.argwhere(bad)[0]
             raise ValueError(f"{name}_batch.action: illegal move {a[b, t, s]} at episode {b}, "
                              f"step {t}, seat {s}")
+        if weights:
+            w = np.asarray(batch.is_weight, dtype=np.float32)  # the dtype the surrogate gets
+            if not (np.isfinite(w).all() and (w >= 0).all()):
+                raise ValueError(f"{name}_batch.is_weight: TrajeDi's sample weights must be finite "
+                                 "and non-negative")
+            if not w.sum() > 0:
+                raise ValueError(f"{name}_batch.is_weight: TrajeDi's sample weights must have a "
+                                 "positive sum")
 
-    def _sequences(self, batch: Batch, all_seats: bool) -> _Seqs:
-        """Time-major seat-sequences of `batch`: all 2B, or only the trained seats."""
-        dev = self.device
+    def _device_arrays(self, batch: Batch, name: str, cols: np.ndarray) -> dict[str, torch.Tensor]:
+        """Every array of `batch` the update reads, on the learner's device, moved once.
+
+        On the CPU these are views of the batch's arrays. On an accelerator they are packed
+        into one pinned host buffer (kept per batch kind and reused) and sent in one
+        non-blocking copy; the tensors returned are views into its device copy. Before a
+        buffer is refilled, the event recorded after its last copy is waited on (it has long
+        completed: every update ends by reading its results back)."""
+        arrays = {
+            "obs": np.asarray(batch.obs), "legal": np.asarray(batch.legal),
+            "action": np.asarray(batch.action), "aux": np.asarray(batch.aux),
+            "aux_mask": np.asarray(batch.aux_mask), "acting": np.asarray(batch.acting),
+            "mask": np.asarray(batch.mask, dtype=bool),
+            "train_seat": np.asarray(batch.train_seat, dtype=bool),
+            "reward": np.asarray(batch.reward, dtype=np.float32),
+            "length": np.asarray(batch.length, dtype=np.int64),
+            "is_weight": np.asarray(batch.is_weight, dtype=np.float32),
+            "logp_mu": np.asarray(batch.logp_mu, dtype=np.float32),
+            "cols": np.asarray(cols, dtype=np.int64),
+        }
+        if self.device.type == "cpu":
+            return {k: torch.as_tensor(v) for k, v in arrays.items()}
+        spans, total = {}, 0
+        for k, v in arrays.items():
+            spans[k] = (total, v)
+            total += -(-v.nbytes // 8) * 8  # 8-byte aligned, so each field views as its dtype
+        held = self._pinned.get(name)
+        if held is not None:
+            held[1].synchronize()
+        if held is None or held[0].numel() < total:
+            held = (torch.empty(max(total, 1), dtype=torch.uint8, pin_memory=True), None)
+        buf = held[0]
+        host = buf.numpy()
+        for off, v in spans.values():
+            host[off:off + v.nbytes].view(v.dtype).reshape(v.shape)[...] = v
+        dev = buf[:total].to(self.device, non_blocking=True)
+        event = torch.cuda.Event()
+        event.record()
+        self._pinned[name] = (buf, event)
+        out = {}
+        for k, (off, v) in spans.items():
+            dtype = torch.from_numpy(np.empty(0, v.dtype)).dtype
+            out[k] = dev[off:off + v.nbytes].view(dtype).view(v.shape)
+        return out
+
+    def _sequences(self, batch: Batch, all_seats: bool, name: str = "sp"
+                   ) -> tuple[_Seqs, dict[str, torch.Tensor]]:
+        """Time-major seat-sequences of `batch` (all 2B, or only the trained seats), and the
+        batch's arrays on the device (`_device_arrays`; the batch moves there once)."""
         B, T = batch.mask.shape
         ts = np.asarray(batch.train_seat, dtype=bool).reshape(-1)  # [2B], k = 2b + s
-        cols = np.arange(2 * B) if all_seats else np.flatnonzero(ts)
+        dev = self._device_arrays(batch, name, np.arange(2 * B) if all_seats else np.flatnonzero(ts))
+        cols = dev["cols"]
         ep = cols // 2  # episode of each sequence
 
-        def seq(x: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
-            t = torch.as_tensor(np.asarray(x)).to(dev)  # [B, T, 2, ...]
-            t = t.transpose(0, 1).reshape(T, 2 * B, *t.shape[3:])[:, torch.as_tensor(cols)]
+        def seq(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+            t = t.transpose(0, 1).reshape(T, 2 * B, *t.shape[3:])  # [B, T, 2, ...] -> [T, 2B, ...]
+            t = t if all_seats else t[:, cols]
             return t if dtype is None else t.to(dtype)
 
-        mask = torch.as_tensor(np.asarray(batch.mask, dtype=bool)).to(dev).T[:, ep]  # [T, K]
-        train = mask & torch.as_tensor(ts[cols]).to(dev)[None, :]
+        mask = dev["mask"].T[:, ep]  # [T, K]
+        train = mask & dev["train_seat"].reshape(-1)[cols][None, :]
         return _Seqs(
             # float once here, not in each of the 2-4 forward passes over these sequences
-            obs=seq(batch.obs, torch.float32), legal=seq(batch.legal, torch.bool),
-            action=seq(batch.action, torch.int64),
-            reward=torch.as_tensor(np.asarray(batch.reward, dtype=np.float32)).to(dev).T[:, ep],
-            length=torch.as_tensor(np.asarray(batch.length, dtype=np.int64)).to(dev)[ep],
+            obs=seq(dev["obs"], torch.float32), legal=seq(dev["legal"], torch.bool),
+            action=seq(dev["action"], torch.int64),
+            reward=dev["reward"].T[:, ep],
+            length=dev["length"][ep],
             train=train,
-            weight=torch.as_tensor(np.asarray(batch.is_weight, dtype=np.float32)).to(dev)[ep],
-            aux=seq(batch.aux, torch.int64),
-            aux_mask=seq(batch.aux_mask, torch.bool) & train[..., None],
-            cols=cols, all_seats=all_seats)
+            weight=dev["is_weight"][ep],
+            aux=seq(dev["aux"], torch.int64),
+            aux_mask=seq(dev["aux_mask"], torch.bool) & train[..., None],
+            cols=cols, all_seats=all_seats), dev
 
     def _td_terms(self, seqs: _Seqs, q: torch.Tensor) -> tuple[torch.Tensor, dict[str, Any]]:
         with torch.no_grad():
@@ -362,20 +472,20 @@ class R2D2Learner:
         boot = double_q_bootstrap(q, q_tgt)
         target = n_step_targets(seqs.reward, boot, seqs.length, self.cfg.discount, self.cfg.n_step)
         q_taken = q.gather(-1, seqs.action[..., None]).squeeze(-1)  # [T, K]
-        return td_loss(q_taken, target, seqs.train, seqs.weight)
+        return td_loss(q_taken, target, seqs.train, seqs.weight, sync=False)
 
-    def _priorities(self, batch: Batch, seqs: _Seqs, td_abs: torch.Tensor) -> np.ndarray:
-        """Per-episode priority over the |td| of all its trained steps (both seats in SP)."""
+    def _priorities(self, batch: Batch, seqs: _Seqs, td_abs: torch.Tensor) -> torch.Tensor:
+        """Per-episode priority [B] over the |td| of all its trained steps (both seats in SP),
+        on the device (read back with the update's other results)."""
         B, T = batch.mask.shape
         full = td_abs.new_zeros(T, 2 * B)
         fmask = torch.zeros(T, 2 * B, dtype=torch.bool, device=td_abs.device)
-        cols = torch.as_tensor(seqs.cols, device=td_abs.device)
+        cols = seqs.cols
         full[:, cols] = td_abs
         fmask[:, cols] = seqs.train
         # [T, 2B] -> [T, B, 2] -> [2T, B]: both seats' steps form one sequence per episode.
         flat = lambda x: x.view(T, B, 2).permute(0, 2, 1).reshape(2 * T, B)  # noqa: E731
-        pri = sequence_priorities(flat(full), flat(fmask), self.cfg.priority_eta)
-        return pri.cpu().numpy().astype(np.float64)
+        return sequence_priorities(flat(full), flat(fmask), self.cfg.priority_eta)
 
     def _acting_log_probs(self, q: torch.Tensor, seqs: _Seqs, acting: torch.Tensor) -> torch.Tensor:
         """log pi(a_t | tau_t) of the acting seat's move: q [T, 2B, A] (all seats) -> [B, T]."""
@@ -387,13 +497,13 @@ class R2D2Learner:
         logp = policy_log_probs(q_act, legal_act, self.cfg.temperature)
         return logp.gather(-1, a_act[..., None]).squeeze(-1).T  # [B, T]
 
-    def _trajedi_term(self, batch: Batch, seqs: _Seqs, q: torch.Tensor,
+    def _trajedi_term(self, dev: dict[str, torch.Tensor], seqs: _Seqs, q: torch.Tensor,
                       members: Sequence[Snapshot]) -> tuple[torch.Tensor, dict[str, Any]]:
+        """The surrogate on the SP batch whose device arrays are `dev` (`_device_arrays`)."""
         from pbt.trajedi import trajedi_surrogate
 
         tc = self.cfg.trajedi
-        dev = self.device
-        acting = torch.as_tensor(np.asarray(batch.acting, dtype=np.int64)).to(dev)  # [B, T]
+        acting = dev["acting"].to(torch.int64)  # [B, T]
         others = self._other_member_q(seqs, members)  # {j: q_j [T, 2B, A]}
         logp = []
         for j in range(self.n_members):
@@ -401,13 +511,11 @@ class R2D2Learner:
                 logp.append(self._acting_log_probs(q, seqs, acting))
             else:
                 logp.append(self._acting_log_probs(others[j], seqs, acting))
-        mask = torch.as_tensor(np.asarray(batch.mask, dtype=bool)).to(dev)
-        log_mu = torch.as_tensor(np.asarray(batch.logp_mu, dtype=np.float32)).to(dev)
-        weight = torch.as_tensor(np.asarray(batch.is_weight, dtype=np.float32)).to(dev)
-        return trajedi_surrogate(torch.stack(logp), self.policy_id, mask, tc.gamma,
-                                 estimator=tc.estimator, log_mu=log_mu, is_level=tc.is_level,
-                                 is_clip=tc.is_clip, sample_weight=weight,
-                                 include_score_term=tc.include_score_term)
+        # is_weight's values were checked on the host (`_check_batch`): no device syncs here
+        return trajedi_surrogate(torch.stack(logp), self.policy_id, dev["mask"], tc.gamma,
+                                 estimator=tc.estimator, log_mu=dev["logp_mu"], is_level=tc.is_level,
+                                 is_clip=tc.is_clip, sample_weight=dev["is_weight"],
+                                 include_score_term=tc.include_score_term, check_weights=False)
 
     def _latest_members(self, members: Sequence[Snapshot]) -> dict[int, Snapshot]:
         latest: dict[int, Snapshot] = {}
@@ -444,6 +552,62 @@ class R2D2Learner:
             return {j: q[k] for k, j in enumerate(ids)}
         with torch.no_grad():
             return {j: net(seqs.obs, seqs.legal)[0] for j, net in zip(ids, nets, strict=True)}
+
+
+def sp_return(batch: Batch) -> float:
+    """Mean final score of the batch's episodes: each episode's rewards summed over its moves
+    (HLE rewards are score changes, and losing the last life gives back the whole score, so
+    the sum is the final score), weighted by `Batch.is_weight`, so prioritized replay's
+    over-sampling is corrected as it is for the TD and TrajeDi terms (with equal weights, the
+    plain mean)."""
+    mask = np.asarray(batch.mask, dtype=bool)
+    score = np.where(mask, np.asarray(batch.reward, dtype=np.float64), 0.0).sum(1)  # [B]
+    w = np.asarray(batch.is_weight, dtype=np.float64)
+    return float((w * score).sum() / w.sum()) if w.sum() > 0 else float(score.mean())
+
+
+def _read_back(prios: dict[str, torch.Tensor], logs: Sequence[tuple[str, torch.Tensor]]
+               ) -> tuple[dict[str, np.ndarray], list[tuple[str, float]]]:
+    """One device-to-host transfer of an update's results: the priorities ([B] float64 numpy
+    each) and the logged 0-dim tensors (as Python floats, in order)."""
+    parts = [p.detach().to(torch.float64).reshape(-1) for p in prios.values()]
+    if logs:
+        parts.append(torch.stack([v.detach().to(torch.float64).reshape(()) for _, v in logs]))
+    flat = torch.cat(parts).cpu().numpy() if parts else np.zeros(0)
+    out, at = {}, 0
+    for name, p in prios.items():
+        out[name] = flat[at:at + p.numel()].copy()
+        at += p.numel()
+    return out, [(k, float(x)) for (k, _), x in zip(logs, flat[at:], strict=True)]
+
+
+def _logged_scalars(values: Sequence[tuple[str, float]]) -> dict[str, float]:
+    """The update's logged scalars from the values `_read_back` returned: the per-batch parts
+    combined with the same host arithmetic, in the same order, as reading each one itself."""
+    out: dict[str, float] = {}
+    td_sum = aux_sum = q_sum = acc_hits = correct = 0.0
+    q_count = acc_count = 0
+    for key, v in values:
+        if key == "td":
+            td_sum += v
+        elif key == "q_sum":
+            q_sum += v
+        elif key == "q_count":
+            q_count += int(v)
+        elif key == "aux":
+            aux_sum += v
+        elif key == "aux_correct":
+            correct = v
+        elif key == "aux_count":
+            count = int(v)
+            acc_hits += (correct / count * count) if count else 0.0  # = aux_acc x count
+            acc_count += count
+        else:  # trajedi_loss and the surrogate's extras; loss and grad_norm (once each)
+            out[key] = v
+    out.update({"td_loss": td_sum, "aux_loss": aux_sum,
+                "aux_acc": acc_hits / acc_count if acc_count else float("nan"),
+                "q_mean": q_sum / max(q_count, 1)})
+    return out
 
 
 def _is_scalar(v: Any) -> bool:

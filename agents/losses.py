@@ -66,14 +66,15 @@ def n_step_targets(reward: torch.Tensor, bootstrap: torch.Tensor, length: torch.
 
 
 def td_loss(q_taken: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
-            weight: torch.Tensor) -> tuple[torch.Tensor, dict[str, Any]]:
+            weight: torch.Tensor, sync: bool = True) -> tuple[torch.Tensor, dict[str, Any]]:
     """Huber TD loss over valid steps.
 
     q_taken [T, K] = Q_online(s_t, a_t), target [T, K] (treated as constant),
     mask [T, K] bool (valid and trained), weight [K] (prioritized-replay IS
     weight of the sequence's episode). Loss = sum_k weight_k * sum_t mask *
     huber(td) / #sequences with a valid step. Extras: "td_abs" [T, K]
-    (|td|, zero where masked, detached), "num_steps".
+    (|td|, zero where masked, detached), "num_steps" (an int; with ``sync=False`` a 0-dim
+    tensor, so nothing is read back from an accelerator).
     """
     if q_taken.shape != target.shape or q_taken.shape != mask.shape:
         raise ValueError(f"q_taken, target, mask: expected equal shapes, got {list(q_taken.shape)}, "
@@ -86,7 +87,8 @@ def td_loss(q_taken: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     per_seq = (huber * mask_f).sum(0)  # [K]
     num_seq = (mask.any(0)).sum().clamp(min=1)
     loss = (per_seq * weight).sum() / num_seq
-    return loss, {"td_abs": (td.detach().abs() * mask_f), "num_steps": int(mask.sum())}
+    num_steps = mask.sum()
+    return loss, {"td_abs": (td.detach().abs() * mask_f), "num_steps": int(num_steps) if sync else num_steps}
 
 
 def sequence_priorities(td_abs: torch.Tensor, mask: torch.Tensor, eta: float) -> torch.Tensor:
@@ -103,7 +105,7 @@ def sequence_priorities(td_abs: torch.Tensor, mask: torch.Tensor, eta: float) ->
     return eta * a.max(0).values + (1.0 - eta) * a.sum(0) / count
 
 
-def aux_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
+def aux_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, sync: bool = True
              ) -> tuple[torch.Tensor, dict[str, Any]]:
     """Masked card-class cross-entropy.
 
@@ -111,7 +113,9 @@ def aux_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
     (slot holds a card, step valid, sequence trained). Per step the CE is
     averaged over the filled slots, summed over steps, then averaged over the
     sequences with a filled slot. Extras: "aux_acc" (fraction of filled slots
-    whose argmax class is right), "aux_count".
+    whose argmax class is right), "aux_count". With ``sync=False`` (nothing read back from an
+    accelerator) the extras are 0-dim tensors instead: "aux_correct" (filled slots whose
+    argmax is right) and "aux_count"; aux_acc = aux_correct / aux_count where the count is > 0.
     """
     if logits.shape[:-1] != target.shape or target.shape != mask.shape:
         raise ValueError(f"logits, target, mask: expected [T, K, H, C], [T, K, H], [T, K, H]; got "
@@ -124,6 +128,8 @@ def aux_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
     num_seq = mask.flatten(2).any(-1).any(0).sum().clamp(min=1)
     loss = per_step.sum() / num_seq
     correct = ((logits.detach().argmax(-1) == tgt).to(logits.dtype) * mask_f).sum()
+    if not sync:
+        return loss, {"aux_correct": correct, "aux_count": mask.sum()}
     count = int(mask.sum())
     acc = float(correct) / count if count else float("nan")
     return loss, {"aux_acc": acc, "aux_count": count}

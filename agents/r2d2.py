@@ -300,7 +300,7 @@ def per_game_epsilons(num_games: int, cfg: ExplorationConfig) -> np.ndarray:
 
 
 def select_actions(q: torch.Tensor, legal: torch.Tensor, eps: torch.Tensor | np.ndarray | None,
-                   cfg: ExplorationConfig, generator: torch.Generator
+                   cfg: ExplorationConfig, generator: torch.Generator, check: bool = True
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pick one legal move per row and report its probability under the rule used.
 
@@ -309,13 +309,17 @@ def select_actions(q: torch.Tensor, legal: torch.Tensor, eps: torch.Tensor | np.
     device. Returns action [B] int64 and logp_mu [B] float32 = log mu(a | tau):
     epsilon: log((1 - eps) * 1[a = greedy] + eps / |legal|); boltzmann: the
     log-softmax of q / act_temperature at a; greedy: 0.
+
+    `check`: verify that every row has a legal move and that eps is in [0, 1] (two reads of
+    device values: host-device syncs on an accelerator). False for callers that checked
+    both on the host (`pbt.rollout.RolloutWorker`: legal masks per step, eps once).
     """
     _check_shape("q", q, [None, None])
     _check_shape("legal", legal, list(q.shape))
     if legal.dtype != torch.bool:
         raise ValueError(f"legal: expected dtype bool, got {legal.dtype}")
     n_legal = legal.sum(-1)  # [B]
-    if bool((n_legal == 0).any()):
+    if check and bool((n_legal == 0).any()):
         rows = torch.nonzero(n_legal == 0).flatten()[:5].tolist()
         raise ValueError(f"legal: rows {rows} have no legal move")
     B = q.shape[0]
@@ -334,7 +338,7 @@ def select_actions(q: torch.Tensor, legal: torch.Tensor, eps: torch.Tensor | np.
         raise ValueError("eps: required in epsilon mode, got None")
     eps_t = torch.as_tensor(eps, dtype=torch.float32, device=q.device)
     _check_shape("eps", eps_t, [B])
-    if bool(((eps_t < 0) | (eps_t > 1)).any()):
+    if check and bool(((eps_t < 0) | (eps_t > 1)).any()):
         raise ValueError(f"eps: must be in [0, 1], got min {eps_t.min().item()}, max {eps_t.max().item()}")
     explore = torch.rand(B, generator=generator, device=q.device) < eps_t
     # Uniform among legal moves: argmax of uniform noise with illegal entries below 0.

@@ -270,6 +270,7 @@ def _others_first(n: int) -> Tensor:
 
 def population_trajedi_loss(step: Tensor, idx: Tensor, mask: Tensor, gamma: float,
                             estimator: Literal["tangent", "exact"] = "tangent",
+                            member_weight: Tensor | None = None,
                             ) -> tuple[Tensor, dict[str, Tensor]]:
     """Sum over G populations and their n members of member i's TrajeDi surrogate on its own
     sampled trajectories (`pbt.trajedi.trajedi_surrogate` with ``member=i``), in one call.
@@ -287,11 +288,16 @@ def population_trajedi_loss(step: Tensor, idx: Tensor, mask: Tensor, gamma: floa
         idx: [G, n, B] trajectories sampled by each member from its own policy.
         mask: [K, T] the trajectory table's step mask.
         gamma, estimator: as in `trajedi_surrogate`.
+        member_weight: [G, n] optional non-negative weight of each member's term (e.g. the
+            reward guard's alpha_eff, agents/guard.py): the loss is then
+            sum_{g,i} w[g, i] * (member i's own surrogate), computed as the surrogate with
+            ``sample_weight`` w[g, i] on each of that member's trajectories, times sum(w).
+            None: every weight 1 (the default path, unchanged).
 
     Returns:
         (loss, extras): loss, a scalar whose gradient w.r.t. member i's parameters is minus
-        its TrajeDi ascent direction; extras["jsd"] [G], each population's sampled estimate of
-        JSD_gamma (mean over members of their per-member terms), detached.
+        its (weighted) TrajeDi ascent direction; extras["jsd"] [G], each population's sampled
+        estimate of JSD_gamma (mean over members of their per-member terms), detached.
     """
     if step.dim() != 4 or idx.dim() != 3 or step.shape[:2] != idx.shape[:2]:
         raise ValueError(f"step must be [G, n, K, T] and idx [G, n, B] with the same G, n; got "
@@ -308,8 +314,24 @@ def population_trajedi_loss(step: Tensor, idx: Tensor, mask: Tensor, gamma: floa
     stacked = on.gather(1, order)  # [G, n_r, n_i, B, T]
     logp = stacked.permute(1, 0, 2, 3, 4).reshape(n, G * n * B, T)  # [n, G*n*B, T]
     m = mask[idx.reshape(-1)]  # [G*n*B, T]
-    loss, extras = trajedi_surrogate(logp, 0, m, gamma, estimator=estimator)
+    if member_weight is None:
+        loss, extras = trajedi_surrogate(logp, 0, m, gamma, estimator=estimator)
+        loss = loss * (G * n)
+    else:
+        if tuple(member_weight.shape) != (G, n) or bool((member_weight < 0).any()):
+            raise ValueError(f"member_weight must be [G, n] = {[G, n]} and >= 0, got "
+                             f"{list(member_weight.shape)}")
+        w = member_weight.detach().to(logp.dtype)
+        total = w.sum()
+        if float(total) > 0.0:
+            # surrogate = sum_b w_b L_b / sum_b w_b, with sum_b w_b = B * sum(w): times sum(w)
+            # gives sum_{g,i} w[g, i] * mean_b L_{g,i,b}, each member's own call weighted.
+            sw = w[:, :, None].expand(G, n, B).reshape(-1)
+            loss, _ = trajedi_surrogate(logp, 0, m, gamma, estimator=estimator, sample_weight=sw)
+            loss = loss * total
+        else:
+            loss = logp.sum() * 0.0  # every weight 0: no TrajeDi gradient at all
     with torch.no_grad():
         own = divergence_terms(logp.detach(), m, gamma)[0]  # [G*n*B], row 0 = sampling member
         jsd = own.reshape(G, n * B).mean(-1)  # [G]
-    return loss * (G * n), {"jsd": jsd}
+    return loss, {"jsd": jsd}

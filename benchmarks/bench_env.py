@@ -32,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hanabi_learning_environment import pyhanabi, rl_env  # noqa: E402
 
-from envs.hanabi import HanabiConfig, HanabiVecEnv  # noqa: E402
+from envs.factory import make_vec_env  # noqa: E402
+from envs.hanabi import HanabiConfig  # noqa: E402
 
 ffi, lib = pyhanabi.ffi, pyhanabi.lib
 
@@ -105,7 +106,7 @@ def bench_raw_cffi(seconds: float, seed: int) -> float:
 
 
 def bench_env(seconds: float, seed: int, num_games: int, other_play: bool = False) -> float:
-    env = HanabiVecEnv(HanabiConfig(other_play=other_play), num_games, seed)
+    env = make_vec_env(HanabiConfig(other_play=other_play), num_games, seed)
     rng = np.random.default_rng(seed)
     out = env.reset()
     steps, start = 0, time.perf_counter()

@@ -83,6 +83,30 @@ def time_updates(runs: dict, reps: int) -> dict[str, float]:
     return out
 
 
+def acting_rate(net_cfg: NetworkConfig, B: int, device: str, rng: np.random.Generator,
+                seconds: float = 2.0, min_calls: int = 20) -> dict[str, float]:
+    """(game, seat) slot-steps/s and calls/s of one batched acting step (`net.step` +
+    `select_actions`, epsilon-greedy) over B slots whose inputs are already on `device`."""
+    net = RecurrentQNet(OBS_DIM, NUM_ACTIONS, HAND, net_cfg).to(device).eval()
+    state = net.initial_state(B)
+    obs = torch.as_tensor(rng.random((B, OBS_DIM)) < 0.1, dtype=torch.float32, device=device)
+    legal = torch.as_tensor(rng.random((B, NUM_ACTIONS)) < 0.6, device=device)
+    legal[:, -1] = True
+    eps = torch.full((B,), 0.1, device=device)
+    explore = ExplorationConfig(mode="epsilon")
+    gen = torch.Generator(device=device).manual_seed(0)
+    calls = 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds or calls < min_calls:
+        q, state = net.step(obs, legal, state)
+        select_actions(q, legal, eps, explore, gen)
+        calls += 1
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()  # the steps above only queue work on the device
+    elapsed = time.perf_counter() - t0
+    return {"slot_steps_per_s": B * calls / elapsed, "calls_per_s": calls / elapsed}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--hidden", type=int, default=128, help="ff and LSTM units")
@@ -128,24 +152,9 @@ def main() -> None:
                                    / res["update_s_plain_sp_xp_cpu"])
 
     # Acting: one batched step of 256 (game, seat) slots.
-    B = 256
-    net = RecurrentQNet(OBS_DIM, NUM_ACTIONS, HAND, net_cfg).to(args.device).eval()
-    state = net.initial_state(B)
-    obs = torch.as_tensor(rng.random((B, OBS_DIM)) < 0.1, dtype=torch.float32, device=args.device)
-    legal = torch.as_tensor(rng.random((B, NUM_ACTIONS)) < 0.6, device=args.device)
-    legal[:, -1] = True
-    eps = torch.full((B,), 0.1, device=args.device)
-    explore = ExplorationConfig(mode="epsilon")
-    gen = torch.Generator(device=args.device).manual_seed(0)
-    calls = 0
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < 2.0 or calls < 20:
-        q, state = net.step(obs, legal, state)
-        select_actions(q, legal, eps, explore, gen)
-        calls += 1
-    elapsed = time.perf_counter() - t0
-    res["act_steps_per_s_b256"] = B * calls / elapsed
-    res["act_calls_per_s_b256"] = calls / elapsed
+    act = acting_rate(net_cfg, 256, args.device, rng)
+    res["act_steps_per_s_b256"] = act["slot_steps_per_s"]
+    res["act_calls_per_s_b256"] = act["calls_per_s"]
     res.update({"hidden": args.hidden, "lstm_layers": args.lstm_layers, "batch": args.batch,
                 "mean_steps": args.steps, "threads": torch.get_num_threads(), "device": args.device})
     for k, v in res.items():

@@ -69,6 +69,7 @@ checkpoint:
 logging:
   progress_every_s: 30
   tb_every_s: 15
+# fits a 2-CPU machine or cluster: 3 learners x 0.25 + 2 workers x 0.5 = 1.75 CPUs reserved
 ray:
   worker_num_cpus: 0.5
-  learner_num_cpus: 0.5
+  learner_num_cpus: 0.25

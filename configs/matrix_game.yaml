@@ -32,7 +32,7 @@ num_runs: 50            # paper: 50 runs per scheme
 population_size: 2      # paper: populations of two agents (+ the BR)
 alpha: 1.0              # not given by the paper; JSD <= log 2 ~ 0.69 is then on the payoff's scale
 gamma: 1.0              # one-step game: the paper notes gamma does not matter there
-estimator: tangent      # eq. 6, the paper's estimator ("exact" = DESIGN 2b)
+estimator: tangent      # eq. 6, the paper's estimator ("exact" = docs/design.md §6)
 
 # Not given by the paper (our choices; the same optimiser as the tree experiment):
 init_sigma: 1.0         # random init: logits ~ N(0, 1)

@@ -53,7 +53,9 @@ checkpoint:
 logging:
   progress_every_s: 5
   tb_every_s: 5
+# Reservations fit a 2-CPU cluster (`ray start --head --num-cpus 2`, README "Running on a
+# cluster"): 3 learners x 0.25 + 2 workers x 0.5 = 1.75 CPUs. They are Ray's bookkeeping only;
+# the processes share the cores the machine has.
 ray:
-  local_num_cpus: 4
-  worker_num_cpus: 1
-  learner_num_cpus: 0.5
+  worker_num_cpus: 0.5
+  learner_num_cpus: 0.25

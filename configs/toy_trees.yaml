@@ -14,7 +14,10 @@ population_size: 5       # paper: n = number of solutions
 alpha: 4.0               # paper's value on the incomplete tree; the paper gives none for the
                          # complete tree, so the same weight is used there
 gamma: 1.0               # paper: gamma = 1 (plain trajectory JSD)
-estimator: both          # run eq. 6 ("tangent", top-level results) and DESIGN 2b ("exact")
+estimator: both          # run eq. 6 ("tangent") and docs/design.md §6 ("exact", top-level results:
+                         # more solutions found at no cost in return, docs/guard_results_draft.md)
+guard:                   # reward guard of the TrajeDi settings (agents/guard.py); off = plain alpha
+  mode: "off"            # "lagrange" or "gate" to turn it on (quote "off": YAML reads off as false)
 
 # Not given by the paper (our choices, see RESULTS.md for a sensitivity check):
 init_sigma: 1.0          # random init: logits ~ N(0, 1)

@@ -39,7 +39,8 @@ game object seeded from ``SeedSequence(seed)``; HLE draws each dealt card from
 that game's generator) and the Other-Play draws: same seed and same actions
 give the same observations. Games get different seeds, hence different decks.
 
-This module imports neither torch nor ray.
+The env implements `envs.vec_env.VecEnv` (where `StepOutput` and `IllegalActionError`
+live; they are re-exported here). This module imports neither torch nor ray.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ import numpy as np
 from hanabi_learning_environment import pyhanabi
 
 from envs.hanabi_layout import EncodingLayout, all_permutations
+from envs.vec_env import IllegalActionError, StepOutput
 from pbt.config import check
 
 ffi = pyhanabi.ffi
@@ -118,46 +120,6 @@ def hle_params(cfg: HanabiConfig) -> dict[str, int | bool]:
         "observation_type": _CARD_KNOWLEDGE,
         "random_start_player": False,
     }
-
-
-@dataclass
-class StepOutput:
-    """What `HanabiVecEnv.reset` / `step` return; N games, seats 0 and 1 (see module doc)."""
-
-    obs: np.ndarray
-    """[N, 2, D] uint8: canonical HLE encoding of seat s's observation, in seat s's colour
-    frame; the last-action section is zero when hide_last_action is on."""
-    legal: np.ndarray
-    """[N, 2, A] bool: acting seat: its legal moves in its own frame (no-op False);
-    the other seat: only the no-op (index A - 1)."""
-    acting: np.ndarray
-    """[N] int8: the seat to move next."""
-    reward: np.ndarray
-    """[N] float32: score change caused by the move just made (HLE: losing the last life
-    drops the score to 0, so that move's reward is minus the fireworks total). 0 on reset."""
-    done: np.ndarray
-    """[N] bool: the move just made ended the game (the slot already holds a new game)."""
-    score: np.ndarray
-    """[N] int32: final HLE score of the game that just ended where done, else 0."""
-    aux: np.ndarray
-    """[N, 2, H] int8: per own slot of seat s, from the true hand: 0 playable now,
-    1 already played on its firework (discardable), 2 other (also for empty slots)."""
-    aux_mask: np.ndarray
-    """[N, 2, H] bool: the slot holds a card."""
-    colour_perm: np.ndarray
-    """[N, 2, C] int8: Other-Play permutation of the current game: seat s sees true colour c
-    as colour_perm[n, s, c] (identity when Other-Play is off)."""
-    final_colour_perm: np.ndarray
-    """[N, 2, C] int8: permutation of the game that reward/done/score describe; differs from
-    colour_perm only where done."""
-    bombed: np.ndarray
-    """[N] bool: where done, the game ended by losing the last life token (HLE's end-of-game
-    status OUT_OF_LIFE_TOKENS; its score is then 0); False elsewhere. A score of 0 alone does
-    not tell: a game can also run out of cards with nothing played."""
-
-
-class IllegalActionError(ValueError):
-    """An action that is not legal for its seat; the message names game, seat and legal moves."""
 
 
 class HanabiVecEnv:

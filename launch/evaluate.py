@@ -4,7 +4,7 @@ Usage::
 
     python launch/evaluate.py --method trajedi runs/a runs/b --method pool_br runs/c runs/d \\
         [--games 1000] [--seed 0] [--out DIR] [--agents auto|br|members] \\
-        [--address ADDR] [--batch 256] [--threads N]
+        [--address ADDR] [--batch 256] [--threads N] [--device cpu|cuda|auto]
 
 Each path is a checkpoint directory (``.../checkpoints/ckpt-<tag>``) or a run
 directory (its latest complete checkpoint is used). The agents of a run
@@ -12,7 +12,8 @@ directory (its latest complete checkpoint is used). The agents of a run
 (Table 1 reports BRs for the pool methods), else every member (independently
 trained agents); ``br`` = the BR (a run without one is an error); ``members``
 = every member. All checkpoints of one method must share the game variant
-(every ``env`` field but ``other_play``, a training device); network sizes may
+(``game`` and every field of its section, ``env`` or ``signal``, but ``other_play``, a
+training device); network sizes may
 differ (each network is rebuilt from its checkpoint's ``net_meta``).
 
 Per method, every agent plays ``--games`` greedy SP games and every ordered
@@ -43,6 +44,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -58,12 +60,13 @@ if __package__ in (None, ""):  # run as a script: make the repo importable
 import torch  # noqa: E402
 
 from agents.r2d2 import NetworkConfig, RecurrentQNet  # noqa: E402
-from envs.hanabi import HanabiConfig, HanabiVecEnv  # noqa: E402
+from envs.factory import GAMES, EnvConfig, game_config_from_dict, game_name, make_vec_env  # noqa: E402
 from pbt import analysis  # noqa: E402
 from pbt.checkpoint import CheckpointError, latest_checkpoint, open_checkpoint  # noqa: E402
 from pbt.config import ConfigError, from_dict, to_dict  # noqa: E402
 from pbt.core import br_id, policy_name  # noqa: E402
-from pbt.evaluation import PairResult, play_pairs  # noqa: E402
+from pbt.evaluation import MAX_SEED, PairResult, play_pairs  # noqa: E402
+from pbt.preflight import InputError, check_writable_dir  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 AGENT_MODES = ("auto", "br", "members")
@@ -97,7 +100,8 @@ class Method:
     """Agents of one method and the game variant they share."""
 
     name: str
-    env: HanabiConfig
+    env: EnvConfig
+    """The game's env config (`envs.factory`: Hanabi or the signalling game)."""
     agents: list[Agent]
 
 
@@ -114,11 +118,15 @@ def _run_dir_of(ckpt: Path) -> Path:
     return ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
 
 
-def _variant(env: HanabiConfig) -> dict[str, Any]:
-    return {k: v for k, v in to_dict(env).items() if k not in _NOT_VARIANT}
+def _variant(env: EnvConfig) -> dict[str, Any]:
+    """The game and its settings by dotted config key ("game", "env.colors", "signal.rounds")."""
+    game = game_name(env)
+    section = GAMES[game][0]
+    return {"game": game, **{f"{section}.{k}": v for k, v in to_dict(env).items()
+                             if k not in _NOT_VARIANT}}
 
 
-def load_run(path: str | Path, agents: str) -> tuple[Path, HanabiConfig, list[Agent]]:
+def load_run(path: str | Path, agents: str) -> tuple[Path, EnvConfig, list[Agent]]:
     """Open the checkpoint at `path` (checkpoint dir or run dir) and load its agents.
 
     Returns (checkpoint directory, env config, agents with ``label`` = policy
@@ -139,7 +147,7 @@ def load_run(path: str | Path, agents: str) -> tuple[Path, HanabiConfig, list[Ag
         raise EvaluateError(_one_line(err)) from None
     config = reader.config
     try:
-        env = from_dict(HanabiConfig, dict(config.get("env", {})))
+        env = game_config_from_dict(config)
         pop = config["population"]
         n_members, train_br = int(pop["n_members"]), bool(pop["train_br"])
     except (ConfigError, KeyError, TypeError, ValueError) as err:
@@ -152,7 +160,7 @@ def load_run(path: str | Path, agents: str) -> tuple[Path, HanabiConfig, list[Ag
         ids = [br_id(n_members)]
     else:
         ids = list(range(n_members))
-    probe = HanabiVecEnv(env, 1, seed=0)
+    probe = make_vec_env(env, 1, seed=0)
     dims = {"obs_dim": probe.obs_dim, "num_actions": probe.num_actions, "hand_size": probe.hand_size}
     probe.close()
     out = []
@@ -186,6 +194,16 @@ def load_run(path: str | Path, agents: str) -> tuple[Path, HanabiConfig, list[Ag
     return ckpt, env, out
 
 
+def weights_digest(state: Mapping[str, Any]) -> str:
+    """sha256 of a state_dict: every tensor's name, dtype, shape and bytes, in sorted name order."""
+    h = hashlib.sha256()
+    for key in sorted(state):
+        t = state[key].detach().cpu().contiguous()
+        h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def _unique(names: Sequence[str]) -> list[str]:
     seen: dict[str, int] = {}
     out = []
@@ -201,11 +219,11 @@ def load_method(name: str, paths: Sequence[str | Path], agents: str) -> Method:
     env0, path0 = loaded[0][1], paths[0]
     for (_, env, _), p in zip(loaded[1:], paths[1:], strict=True):
         a, b = _variant(env0), _variant(env)
-        diff = [k for k in a if a[k] != b[k]]
+        diff = [k for k in a if a.get(k) != b.get(k)]
         if diff:
-            k = diff[0]
+            k = diff[0]  # "game" first: settings of two different games are not compared
             raise EvaluateError(f"method {name!r}: {path0} and {p} were trained on different game "
-                                f"variants: env.{k} = {a[k]!r} vs {b[k]!r} (XP needs one variant)")
+                                f"variants: {k} = {a[k]!r} vs {b[k]!r} (XP needs one variant)")
     seen: dict[Path, str | Path] = {}
     for (ckpt, _, _), p in zip(loaded, paths, strict=True):
         run_dir = _run_dir_of(ckpt).resolve()
@@ -215,6 +233,17 @@ def load_method(name: str, paths: Sequence[str | Path], agents: str) -> Method:
             raise EvaluateError(f"method {name!r}: {seen[run_dir]} and {p} are checkpoints of the "
                                 f"same run ({run_dir}); XP needs independently trained runs")
         seen[run_dir] = p
+    first: dict[str, tuple[str | Path, str]] = {}
+    for (_, _, agents_), p in zip(loaded, paths, strict=True):
+        for ag in agents_:
+            # a copied run directory passes the same-run test above: compare the weights
+            digest = weights_digest(ag.weights)
+            if digest in first:
+                q, label = first[digest]
+                raise EvaluateError(f"method {name!r}: {q} ({label}) and {p} ({ag.label}) have "
+                                    f"byte-identical network weights: a copy of one agent is not an "
+                                    f"independent agent (their XP would be SP)")
+            first[digest] = (p, ag.label)
     runs = _unique([_run_dir_of(ckpt).name or str(ckpt) for ckpt, _, _ in loaded])
     out: list[Agent] = []
     for run, (_, _, agents_) in zip(runs, loaded, strict=True):
@@ -252,12 +281,13 @@ class ProgressBar:
         self.stream.flush()
 
 
-def _play_remote(env: HanabiConfig, net_cfg: NetworkConfig, weights: Mapping[int, Any],
+def _play_remote(env: EnvConfig, net_cfg: NetworkConfig, weights: Mapping[int, Any],
                  pair: tuple[int, int], games: int, seed: int, batch: int,
-                 net_cfgs: Mapping[int, NetworkConfig]) -> dict[tuple[int, int], PairResult]:
+                 net_cfgs: Mapping[int, NetworkConfig], device: str = "cpu") -> dict[tuple[int, int], PairResult]:
     """One pairing as a Ray task: `play_pairs` on that pair, one intra-op thread."""
     torch.set_num_threads(1)
-    return play_pairs(env, net_cfg, weights, [pair], games, seed, batch=batch, net_cfgs=net_cfgs)
+    return play_pairs(env, net_cfg, weights, [pair], games, seed, batch=batch, net_cfgs=net_cfgs,
+                      device=device)
 
 
 def method_pairs(k: int) -> list[tuple[int, int]]:
@@ -266,11 +296,11 @@ def method_pairs(k: int) -> list[tuple[int, int]]:
 
 
 def play_methods(methods: Sequence[Method], games: int, seed: int, batch: int, use_ray: bool,
-                 on_games: Callable[[int], None] | None = None
+                 on_games: Callable[[int], None] | None = None, device: str = "cpu"
                  ) -> dict[str, dict[tuple[int, int], PairResult]]:
     """Every method's pairings (agents indexed by position): in this process, or one Ray
-    task per pairing when `use_ray` (Ray must be initialised). `on_games(n)` reports
-    finished games."""
+    task per pairing when `use_ray` (Ray must be initialised; with `device` 'cuda' each task
+    reserves one GPU). `on_games(n)` reports finished games. `device`: where the networks act."""
     out: dict[str, dict[tuple[int, int], PairResult]] = {}
     if not use_ray:
         for m in methods:
@@ -284,18 +314,19 @@ def play_methods(methods: Sequence[Method], games: int, seed: int, batch: int, u
                 last[0] = done
 
             out[m.name] = play_pairs(m.env, cfgs[0], weights, method_pairs(len(m.agents)), games, seed,
-                                     batch=batch, progress=progress, net_cfgs=cfgs)
+                                     batch=batch, progress=progress, net_cfgs=cfgs, device=device)
         return out
     import ray
 
-    remote = ray.remote(num_cpus=1)(_play_remote)
+    # a task sees a GPU only when it reserves one ('auto' plays on the CPU there otherwise)
+    remote = ray.remote(num_cpus=1, num_gpus=1 if device == "cuda" else 0)(_play_remote)
     pending: dict[Any, str] = {}
     for m in methods:
         weights_ref = ray.put({i: a.weights for i, a in enumerate(m.agents)})
         cfgs = {i: a.net_cfg for i, a in enumerate(m.agents)}
         out[m.name] = {}
         for pair in method_pairs(len(m.agents)):
-            ref = remote.remote(m.env, cfgs[0], weights_ref, pair, games, seed, batch, cfgs)
+            ref = remote.remote(m.env, cfgs[0], weights_ref, pair, games, seed, batch, cfgs, device)
             pending[ref] = m.name
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
@@ -348,7 +379,8 @@ def method_report(m: Method, results: Mapping[tuple[int, int], PairResult], move
                                "same_run": m.agents[i].run == m.agents[j].run,
                                **analysis.score_stats(results, [[(i, j)]]).to_dict()})  # type: ignore[union-attr]
     return {
-        "env": to_dict(m.env), "max_score": max_score, "move_names": move_names[:num_moves],
+        "game": game_name(m.env), "env": to_dict(m.env), "max_score": max_score,
+        "move_names": move_names[:num_moves],
         "agents": agents_json, "xp_pairs": pairs_json,
         "xp_matrix": analysis.json_matrix(matrix), "xp_matrix_labels": labels,
         "summary": {k_: (None if s is None else s.to_dict()) for k_, s in summary.items()},
@@ -364,7 +396,7 @@ def write_outputs(methods: Sequence[Method], results: Mapping[str, Mapping[tuple
         "agents, both seat orders pooled (XP); se_games: std(all games, ddof=1)/sqrt(games)"), "methods": {}}
     summaries = {}
     for m in methods:
-        probe = HanabiVecEnv(dataclasses.replace(m.env, other_play=False), 1, seed=0)
+        probe = make_vec_env(dataclasses.replace(m.env, other_play=False), 1, seed=0)
         names = probe.move_names()
         probe.close()
         entry = method_report(m, results[m.name], names, out)
@@ -403,6 +435,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                    "(default: %(default)s)")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads for in-process "
                    "games (default 0: torch's own choice; Ray tasks use 1)")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
+                   help="where the networks act: cpu (default), cuda, or auto (cuda when available); "
+                        "with Ray, cuda makes each pairing's task reserve one GPU")
     args = p.parse_args(argv)
     for spec in args.method:
         if len(spec) < 2:
@@ -413,8 +448,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         p.error(f"--method: name {dup[0]!r} given more than once")
     if args.games < 1:
         p.error(f"--games: must be >= 1, got {args.games}")
-    if args.seed < 0:
-        p.error(f"--seed: must be >= 0, got {args.seed}")
+    if not 0 <= args.seed <= MAX_SEED:
+        p.error(f"--seed: must be in [0, {MAX_SEED}], got {args.seed}")
     if args.batch < 1:
         p.error(f"--batch: must be >= 1, got {args.batch}")
     if args.threads < 0:
@@ -429,6 +464,11 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
     `use_ray`: None = when an address is given (``--address`` or RAY_ADDRESS); the
     caller may also initialise Ray itself and pass True.
     """
+    check_writable_dir(args.out, "--out")  # before any game: results are written last
+    in_process = not (use_ray or (use_ray is None and (args.address or os.environ.get("RAY_ADDRESS"))))
+    if args.device == "cuda" and in_process and not torch.cuda.is_available():
+        raise InputError("--device cuda: torch sees no CUDA device on this machine "
+                         "(torch.cuda.is_available() is false); use cpu or auto")
     methods = [load_method(spec[0], spec[1:], args.agents) for spec in args.method]
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -452,7 +492,8 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
     bar = ProgressBar(k_total)
     t0 = time.monotonic()
     try:
-        results = play_methods(methods, args.games, args.seed, args.batch, use_ray, bar.add)
+        results = play_methods(methods, args.games, args.seed, args.batch, use_ray, bar.add,
+                               device=args.device)
     finally:
         bar.done()
         if started:
@@ -461,6 +502,7 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
             ray.shutdown()
     wall = time.monotonic() - t0
     args_json = {"games": args.games, "seed": args.seed, "agents": args.agents, "batch": args.batch,
+                 "device": args.device,
                  "ray": bool(use_ray), "wall_s": wall,
                  "methods_given": {spec[0]: list(spec[1:]) for spec in args.method}}
     out = Path(args.out)
@@ -483,7 +525,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         run(args)
-    except (EvaluateError, CheckpointError, ConfigError) as err:
+    except (EvaluateError, CheckpointError, ConfigError, InputError) as err:
         print(f"evaluate.py: error: {_one_line(err)}", file=sys.stderr)
         return 2
     return 0

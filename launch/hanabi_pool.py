@@ -15,6 +15,10 @@ joins a running cluster, as inside `ray job submit`. `runtime: serial` (or
 change what a resume allows, see pbt.pool_config.RESUME_MAY_CHANGE) and continues in the
 run directory that holds the checkpoint (`--logdir` continues elsewhere). Everything is
 checked before anything is written: a rejected resume leaves the run directory as it was.
+A damaged newest checkpoint is refused, naming the intact older one to resume explicitly.
+One run at a time holds a run directory (`<logdir>/.lock`); Ctrl-C stops the run between
+two loop iterations, writes a checkpoint (Ctrl-C again to stop at once) and says what
+there is to resume from.
 """
 
 from __future__ import annotations
@@ -27,12 +31,16 @@ from pathlib import Path
 from pbt.checkpoint import (
     MANIFEST,
     CheckpointError,
+    RunDirInUse,
     latest_checkpoint,
-    open_checkpoint,
     read_manifest,
+    resume_checkpoint,
+    run_dir_holder,
 )
-from pbt.config import ConfigError, describe, load_config
+from pbt.config import ConfigError, describe, load_config, load_yaml
+from pbt.placement import PlacementError
 from pbt.pool_config import PoolConfig
+from pbt.preflight import InputError, check_run, check_writable_dir
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "local.yaml"
 CHECKPOINTS = "checkpoints"  # <logdir>/checkpoints/ckpt-*: the layout pbt.runner writes
@@ -40,12 +48,33 @@ CHECKPOINTS = "checkpoints"  # <logdir>/checkpoints/ckpt-*: the layout pbt.runne
 
 def resumed_checkpoint(resume: Path) -> Path:
     """The checkpoint `--resume` names: a run directory's (or checkpoints root's) newest
-    complete one, or the checkpoint directory itself. CheckpointError when there is none."""
-    path = latest_checkpoint(resume)
-    if path is None:
-        open_checkpoint(resume)  # raises the precise reason (missing, incomplete, empty)
-        raise CheckpointError(f"--resume {resume}: no complete checkpoint found there")
-    return path
+    one, or the checkpoint directory itself. CheckpointError when there is none, when that
+    one is damaged (naming the intact older one to resume explicitly), or when another run
+    holds the run directory (asked first: that run may be writing its checkpoints)."""
+    candidates = [resume]
+    if resume.name == CHECKPOINTS:
+        candidates.append(resume.parent)
+    elif resume.parent.name == CHECKPOINTS:
+        candidates.append(resume.parent.parent)
+    for run_dir in candidates:
+        pid = run_dir_holder(run_dir)
+        if pid is not None:
+            raise RunDirInUse(f"run directory {run_dir} is in use by another run (pid {pid})")
+    return resume_checkpoint(resume)
+
+
+def interrupted(logdir: Path | None) -> str:
+    """The line for a run stopped by Ctrl-C: what there is to resume from, as it is on disk."""
+    ckpt = latest_checkpoint(logdir) if logdir is not None and logdir.is_dir() else None
+    if ckpt is None:
+        return ("interrupted before the first checkpoint was written: there is nothing to "
+                "resume; start the run again")
+    try:
+        ckpt = resume_checkpoint(logdir)
+    except CheckpointError as err:
+        return f"interrupted: {err}"
+    steps = read_manifest(ckpt)["meta"].get("env_steps", "?")
+    return f"interrupted: checkpoint {ckpt} (env step {steps}) is complete; continue with --resume {logdir}"
 
 
 def run_dir_of(checkpoint: Path, resume: Path) -> Path:
@@ -85,10 +114,16 @@ def main(argv: list[str] | None = None) -> int:
     overrides = list(args.overrides)
     if args.runtime:
         overrides.append(f"runtime={args.runtime}")
+    logdir: Path | None = None  # once known: where an interrupted run's checkpoints are
     try:
         run_dir = ckpt = None
         source: Path | dict = args.config or DEFAULT_CONFIG
         where = str(source)
+        if args.config is not None:
+            try:  # every way the file is unusable: one line naming the flag
+                load_yaml(args.config)
+            except ConfigError as err:
+                raise InputError(f"--config {err}") from None
         if args.resume is not None:
             ckpt = resumed_checkpoint(args.resume)
             run_dir = args.logdir or run_dir_of(ckpt, args.resume)
@@ -98,6 +133,9 @@ def main(argv: list[str] | None = None) -> int:
                 source, where = read_manifest(ckpt)["config"], str(ckpt / MANIFEST)
         cfg = load_config(PoolConfig, source, overrides=overrides)
         logdir = args.logdir or run_dir or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        # before anything is built: the run fits this machine, and its directory is writable
+        check_run(cfg, args.address)
+        check_writable_dir(logdir, "--logdir")
         print(f"config {where}")
         if cfg.runtime == "serial":
             from pbt.runner import SerialRunner
@@ -108,12 +146,11 @@ def main(argv: list[str] | None = None) -> int:
 
             runner = RayRunner(cfg, logdir, resume=ckpt, address=args.address)
         runner.run()
-    except (ConfigError, CheckpointError) as err:
+    except (ConfigError, CheckpointError, PlacementError, InputError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: the last complete checkpoint is intact; continue with --resume",
-              file=sys.stderr)
+        print(interrupted(logdir), file=sys.stderr)
         return 130
     return 0
 

@@ -49,6 +49,7 @@ import torch
 if __package__ in (None, ""):  # run as a script: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from agents.guard import GuardState, RewardGuard, TrajediGuardConfig  # noqa: E402
 from agents.tabular import (  # noqa: E402
     TableSpec,
     compose_seats,
@@ -94,9 +95,15 @@ class MatrixGameConfig(toy_common.TabularPGConfig):
     < 1 would weight the two moves' kernels differently; at 1 it is the JSD of joint actions,
     as in the paper ('the same regardless of gamma' there, where the joint action is one step)."""
     estimator: Literal["tangent", "exact"] = "tangent"
-    """TrajeDi gradient estimator: 'tangent' (eq. 6, the paper's) or 'exact' (DESIGN 2b)."""
+    """TrajeDi gradient estimator: 'tangent' (eq. 6, the paper's) or 'exact'
+    (docs/design.md §6)."""
     eval_every: int = 10
     """Iterations between exact SP/XP evaluations (the learning curves' resolution)."""
+    guard: TrajediGuardConfig = field(default_factory=TrajediGuardConfig)
+    """Reward guard of the trajedi_br members (agents/guard.py, the same rule as the R2D2
+    learner's): member i's weight is alpha_eff = alpha / (1 + lambda_i), keeping its SP return
+    above (1 - tolerance) x its own best EMA SP return; the guard observes the mean return of
+    the member's own sampled SP games. Off by default."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -127,13 +134,18 @@ def sp_xp(p_row: torch.Tensor, q_col: torch.Tensor, M: torch.Tensor) -> tuple[fl
 
 
 def scheme_loss(logits: torch.Tensor, n: int, alpha: float, spec: TableSpec,
-                cfg: MatrixGameConfig, gen: torch.Generator) -> torch.Tensor:
+                cfg: MatrixGameConfig, gen: torch.Generator,
+                guard: RewardGuard | None = None) -> tuple[torch.Tensor, GuardState | None]:
     """The eq.-7 surrogate loss of one scheme's R runs, from freshly sampled games.
 
     Args:
         logits: [R, P, I, A]; with n > 0 members 0..n-1 and the BR at index n (P = n + 1),
             with n = 0 one individual agent per run (P = 1, SP only).
         alpha: TrajeDi weight (0 = no diversity term).
+        guard: the members' reward guard ([R, n]) or None (weight alpha).
+
+    Returns:
+        (loss, the guard's state after this update or None).
     """
     lp = policy_log_probs(logits, spec.legal)  # [R, P, I, A]
     step = step_log_probs(lp, spec)  # [R, P, K, T]
@@ -152,11 +164,17 @@ def scheme_loss(logits: torch.Tensor, n: int, alpha: float, spec: TableSpec,
         # J_XP (eq. 1) is the mean of the two seat orders; a cross-play game's log-probability
         # is the row owner's plus the column owner's, so member and BR both get gradient.
         loss = loss + 0.5 * rl_xp.sum()
-    if alpha > 0:
+    gs = None
+    if alpha > 0 and guard is None:
         td, _ = population_trajedi_loss(step[:, :n], idx[:, :n], spec.mask, cfg.gamma,
                                         cfg.estimator)
         loss = loss + alpha * td
-    return loss
+    elif alpha > 0:
+        gs = guard.update(spec.reward[idx[:, :n]].mean(-1).numpy())  # own SP games' mean return
+        td, _ = population_trajedi_loss(step[:, :n], idx[:, :n], spec.mask, cfg.gamma,
+                                        cfg.estimator, member_weight=torch.as_tensor(gs.weight))
+        loss = loss + td
+    return loss, gs
 
 
 def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
@@ -179,6 +197,10 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
     opt = (torch.optim.Adam(params, lr=cfg.lr) if cfg.optimizer == "adam"
            else torch.optim.SGD(params, lr=cfg.lr))
     alpha = {"trajedi_br": cfg.alpha, "pool_br": 0.0, "individual": 0.0}
+    # the trajedi_br members' reward guard, one entry per (run, member); None: weight alpha
+    guard = (RewardGuard(cfg.guard, cfg.alpha, shape=(R, n))
+             if cfg.guard.mode != "off" and cfg.alpha > 0 and n >= 2 else None)
+    gs = None  # its latest state
     curves: dict[str, dict[str, list[float]]] = {
         s: {"sp": [], "xp": [], "sp_sem": [], "xp_sem": [], "member_sp": [], "member_jsd": []}
         for s in SCHEMES}
@@ -207,6 +229,8 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
                     joint = (pm[..., :, None] * qm[..., None, :]).reshape(R, n, m * k)
                     c["member_jsd"].append(float(_jsd(joint).mean()) if n >= 2 else 0.0)
                 parts.append(f"{s} SP={sp:.3f} XP={xp:.3f}")
+                if s == "trajedi_br" and gs is not None:
+                    parts[-1] += f" a_eff={float(np.mean(gs.weight)):.2f}"
         if it % cfg.log_every == 0 or it == cfg.iterations:
             print(f"[{clock():6.1f}s] it {it:5d}  " + " | ".join(parts), flush=True)
 
@@ -215,8 +239,12 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
             evaluate(it)
         if it == cfg.iterations:
             break
-        loss = sum(scheme_loss(logits[s], n if sizes[s] > 1 else 0, alpha[s], spec, cfg, gen)
-                   for s in SCHEMES)
+        loss = 0
+        for s in SCHEMES:
+            part, state = scheme_loss(logits[s], n if sizes[s] > 1 else 0, alpha[s], spec, cfg,
+                                      gen, guard if s == "trajedi_br" else None)
+            loss = loss + part
+            gs = state if state is not None else gs
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -245,6 +273,7 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
                 results[s]["member_joint_actions"] = [
                     [f"r{int(mm[0, :m].argmax()) + 1}c{int(mm[1, :k].argmax()) + 1}" for mm in run_]
                     for run_ in mem]
+            results[s].update(_guard_summary(gs if s == "trajedi_br" else None))
     results["iterations"] = iters
     results["config"] = toy_common.config_block(cfg)
     results["wall_s"] = clock()
@@ -254,10 +283,20 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
     for s in SCHEMES:
         print(f"{s:11s} SP={results[s]['sp']:.3f}+-{results[s]['sp_sem']:.3f} "
               f"XP={results[s]['xp']:.3f}+-{results[s]['xp_sem']:.3f} "
-              f"final joint actions {results[s]['final_joint_actions']}")
+              f"final joint actions {results[s]['final_joint_actions']}"
+              + (f" member SP={results[s]['member_sp_curve'][-1]:.3f}"
+                 if "member_sp_curve" in results[s] else ""))
     print(f"optimal={results['optimal']:.3f} chance={results['chance']:.3f}")
     print(f"[{clock():6.1f}s] wrote {path}", flush=True)
     return results
+
+
+def _guard_summary(gs: GuardState | None) -> dict[str, float]:
+    """The final guard state's means over runs and members ({} without a guard)."""
+    if gs is None:
+        return {}
+    return {"alpha_eff_final": float(np.mean(gs.weight)), "guard_lambda_final": float(np.mean(gs.lam)),
+            "guard_reference_final": float(np.mean(gs.reference))}
 
 
 def _jsd(joint: torch.Tensor) -> torch.Tensor:

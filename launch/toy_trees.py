@@ -28,12 +28,13 @@ Writes ``OUT/results.json``::
 
     {"complete"|"incomplete": {"baseline_random"|...|"trajedi_entropic":
         {"pi_hat": [16 floats, leaf 1 first], "pi_hat_std": [...], "full_coverage": int, ...}},
-     "estimator": "tangent", "by_estimator": {"tangent": {...same layout...}, "exact": {...}},
+     "estimator": "exact", "by_estimator": {"tangent": {...same layout...}, "exact": {...}},
      "config": {...}, "wall_s": float}
 
-The top-level tree keys hold the results of the first estimator run (``tangent`` when
-``estimator: both``); ``by_estimator`` holds every estimator run (the baselines do not use
-TrajeDi, so they are trained once and appear under every estimator). Figures:
+The top-level tree keys hold the headline estimator's results (``exact`` when ``estimator:
+both``, the default: it found more solutions at no cost in return on the measured tables);
+``by_estimator`` holds every estimator run side by side (the baselines do not use TrajeDi, so
+they are trained once, in the tangent run that goes first, and appear under every estimator). Figures:
 ``OUT/toy_trees_<estimator>.png`` and ``OUT/toy_trees_curves.png``.
 """
 
@@ -51,6 +52,7 @@ import torch
 if __package__ in (None, ""):  # run as a script: make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from agents.guard import RewardGuard, TrajediGuardConfig  # noqa: E402
 from agents.tabular import (  # noqa: E402
     TableSpec,
     init_logits,
@@ -95,10 +97,16 @@ class ToyTreesConfig(toy_common.TabularPGConfig):
     gamma: float = 1.0
     """Action discount of eq. 4 (the paper: 1, the plain trajectory JSD)."""
     estimator: Literal["tangent", "exact", "both"] = "both"
-    """TrajeDi gradient estimator: 'tangent' (eq. 6), 'exact' (DESIGN 2b) or 'both' (two runs
-    of the TrajeDi settings; the top-level results are the tangent run)."""
+    """TrajeDi gradient estimator: 'tangent' (eq. 6), 'exact' (docs/design.md §6) or 'both'
+    (the default: two runs of the TrajeDi settings side by side; the top-level results are the
+    exact run, which found more solutions than tangent at no cost in return)."""
     coverage_threshold: float = 0.5
     """A solution leaf is covered if some member puts at least this probability on it."""
+    guard: TrajediGuardConfig = field(default_factory=TrajediGuardConfig)
+    """Reward guard of the TrajeDi settings (agents/guard.py, the same rule as the R2D2
+    learner's): each member's weight is alpha_eff = alpha / (1 + lambda_i), keeping its return
+    above (1 - tolerance) x its own best EMA return; the guard observes the mean return of the
+    member's own sampled batch. Off by default."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -139,10 +147,19 @@ def train_settings(game: ToyGame, cfg: ToyTreesConfig, settings: Sequence[str], 
     td = alpha > 0  # [S*P] which groups use TrajeDi
     opt = (torch.optim.Adam([logits], lr=cfg.lr) if cfg.optimizer == "adam"
            else torch.optim.SGD([logits], lr=cfg.lr))
+    # One guard entry per (TrajeDi population, member); None: the weight is cfg.alpha.
+    guard = (RewardGuard(cfg.guard, cfg.alpha, shape=(int(td.sum()), n))
+             if cfg.guard.mode != "off" and bool(td.any()) else None)
+    gs = None  # the guard's latest state
     gen = torch.Generator().manual_seed(cfg.seed * 7919 + _EST_SEED[estimator])
     sol = torch.as_tensor(game.leaf_reward >= cfg.high_reward)  # [K]
     curves: dict[str, dict[str, list[float]]] = {s: {"iteration": [], "return": [], "jsd": [],
                                                      "solutions_covered": []} for s in settings}
+    td_row = torch.cumsum(td.long(), 0) - 1  # row of each TrajeDi group in the guard's arrays
+
+    def guard_mean(key: str, s_i: int) -> float:
+        rows = td_row[s_i * P:(s_i + 1) * P].numpy()
+        return float(np.mean(getattr(gs, key)[rows]))
     mask = spec.mask
 
     def exact_stats():
@@ -172,6 +189,11 @@ def train_settings(game: ToyGame, cfg: ToyTreesConfig, settings: Sequence[str], 
                 c["solutions_covered"].append(float(covered[sl].float().mean()))
                 parts.append(f"{s} J={c['return'][-1]:.3f} jsd={c['jsd'][-1]:.3f} "
                              f"cov={c['solutions_covered'][-1]:.1f}")
+                if gs is not None and s.startswith("trajedi"):  # the last update's weights
+                    c.setdefault("guard_iteration", []).append(it)
+                    c.setdefault("alpha_eff", []).append(guard_mean("weight", s_i))
+                    c.setdefault("guard_lambda", []).append(guard_mean("lam", s_i))
+                    parts[-1] += f" a_eff={c['alpha_eff'][-1]:.2f}"
             print(f"[{clock():6.1f}s] {log_prefix} it {it:5d}  " + " | ".join(parts), flush=True)
         if it == cfg.iterations:
             break
@@ -181,10 +203,16 @@ def train_settings(game: ToyGame, cfg: ToyTreesConfig, settings: Sequence[str], 
         idx = sample_trajectories(log_p, cfg.batch_size, gen)  # [G, n, B]
         rl, _ = reinforce_loss(log_p.gather(-1, idx), spec.reward[idx], baseline=cfg.baseline)
         loss = rl.sum()
-        if bool(td.any()):
+        if bool(td.any()) and guard is None:
             td_loss, _ = population_trajedi_loss(step[td], idx[td], mask, cfg.gamma, estimator)
             # Every TrajeDi group uses the same alpha (cfg.alpha).
             loss = loss + cfg.alpha * td_loss
+        elif guard is not None:
+            # each member's observed return: the mean of its own sampled batch
+            gs = guard.update(spec.reward[idx[td]].mean(-1).numpy())
+            td_loss, _ = population_trajedi_loss(step[td], idx[td], mask, cfg.gamma, estimator,
+                                                 member_weight=torch.as_tensor(gs.weight))
+            loss = loss + td_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -206,6 +234,10 @@ def train_settings(game: ToyGame, cfg: ToyTreesConfig, settings: Sequence[str], 
             "member_probs": [[[round(float(x), 6) for x in mem] for mem in pop] for pop in p[sl]],
             "curves": curves[s],
             "alpha": float(alphas[s_i]),
+            **({"alpha_eff_final": guard_mean("weight", s_i),
+                "guard_lambda_final": guard_mean("lam", s_i),
+                "guard_reference_final": guard_mean("reference", s_i)}
+               if gs is not None and s.startswith("trajedi") else {}),
             "estimator": estimator if s.startswith("trajedi") else None,
         }
     return out
@@ -280,8 +312,11 @@ def run(cfg: ToyTreesConfig, out: Path) -> dict[str, Any]:
             summary = ", ".join(f"{s}: {res[s]['full_coverage']}/{cfg.num_populations}"
                                 for s in SETTINGS)
             print(f"[{clock():6.1f}s] {tree}/{est} full coverage: {summary}", flush=True)
-    results: dict[str, Any] = dict(by_est[estimators[0]])
-    results["estimator"] = estimators[0]
+    # the headline results: 'exact' when both run (it beats 'tangent' on the measured tables,
+    # docs/guard_results_draft.md); the training order (tangent first) keeps every number as is
+    headline = "exact" if cfg.estimator == "both" else cfg.estimator
+    results: dict[str, Any] = dict(by_est[headline])
+    results["estimator"] = headline
     results["by_estimator"] = by_est
     results["config"] = toy_common.config_block(cfg)
     results["wall_s"] = clock()

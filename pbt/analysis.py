@@ -243,25 +243,31 @@ def conditional_action_matrix(moves: np.ndarray, num_actions: int) -> np.ndarray
         return np.where(total > 0, counts / np.where(total > 0, total, 1.0), np.nan)
 
 
-_NAME = re.compile(r"([A-Z])(\d+)")
-_GROUPS = ("D", "P", "R", "C")  # the paper's order: discard, play, rank hint, colour hint
+_NAME = re.compile(r"([A-Z])(\d*)")
+# Hanabi in the paper's order: discard, play, rank hint, colour hint; then the signalling
+# game (envs/signal_game.py): arbitrary signal, reveal, guess.
+_GROUPS = ("D", "P", "R", "C", "S", "V", "G")
+_SIGNALS = "RCSV"   # moves that inform the partner (rows of the Figure 5 quadrant)
+_ACTS = "DPG"       # moves that act on what one knows (its columns)
 
 
 def figure5_order(move_names: Sequence[str]) -> tuple[list[int], list[int], list[int]]:
-    """Index orders for plotting: (all moves grouped D, P, R, C; hints R, C; discards/plays D, P).
+    """Index orders for plotting: (all moves grouped D, P, R, C, S, V, G; informing moves
+    R, C, S, V; acting moves D, P, G).
 
-    Names are the env's (``"D1"`` .. , ``"P1"`` .., ``"R1"`` .., ``"C1"`` ..);
-    within a group, by number. Other names (such as ``"noop"``) are left out.
+    Names are the env's: Hanabi's ``"D1"`` .., ``"P1"`` .., ``"R1"`` .., ``"C1"`` ..; the
+    signalling game's ``"S1"`` .., ``"V"``, ``"G1"`` .. (so its quadrant is P(guess | signal),
+    the agent's code). Within a group, by number. Other names (such as ``"noop"``) are left out.
     """
     keyed = []
     for i, name in enumerate(move_names):
         m = _NAME.fullmatch(name)
         if m and m.group(1) in _GROUPS:
-            keyed.append((_GROUPS.index(m.group(1)), int(m.group(2)), i))
+            keyed.append((_GROUPS.index(m.group(1)), int(m.group(2) or 0), i))
     keyed.sort()
     order = [i for _, _, i in keyed]
-    hints = [i for g, _, i in keyed if _GROUPS[g] in "RC"]
-    acts = [i for g, _, i in keyed if _GROUPS[g] in "DP"]
+    hints = [i for g, _, i in keyed if _GROUPS[g] in _SIGNALS]
+    acts = [i for g, _, i in keyed if _GROUPS[g] in _ACTS]
     return order, hints, acts
 
 
@@ -332,8 +338,10 @@ def action_matrix_png(matrix: np.ndarray, move_names: Sequence[str], title: str)
     """PNG of a conditional action matrix P(a_{t+1} | a_t) (`conditional_action_matrix`).
 
     Left: the full matrix, moves grouped D (discard slot), P (play slot), R
-    (rank hint), C (colour hint); right: the quadrant of Figure 5, rows =
-    hints a_t, columns = discards/plays a_{t+1}, values in the cells. Rows =
+    (rank hint), C (colour hint) (signalling game: S signal, V reveal, G
+    guess); right: the quadrant of Figure 5, rows = hints a_t, columns =
+    discards/plays a_{t+1} (signalling game: signals / reveal, then guesses),
+    values in the cells. Rows =
     a_t, columns = a_{t+1}. Rows of moves never made are grey. `move_names`
     lists the names of the matrix's rows (a trailing ``"noop"`` beyond the
     matrix size is ignored).

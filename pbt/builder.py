@@ -2,7 +2,7 @@
 
 The serial runner and the Ray actors both call these factories, so the two
 runtimes cannot drift apart: the Ray layer only decides where each object
-lives (STYLE 2).
+lives.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from agents.learner import R2D2Learner
-from envs.hanabi import HanabiVecEnv
+from envs.factory import make_vec_env
 from pbt.core import Batch, Episode, EpisodeBatch, EpisodeKind
 from pbt.pool_config import PoolConfig
 from pbt.rollout import RolloutWorker
@@ -38,7 +38,7 @@ class EnvDims:
 
 
 def env_dims(cfg: PoolConfig) -> EnvDims:
-    env = HanabiVecEnv(cfg.env, 1, seed=0)
+    env = make_vec_env(cfg, 1, seed=0)
     dims = EnvDims(env.obs_dim, env.num_actions, env.hand_size, env.num_colors, env.max_score)
     env.close()
     return dims
@@ -158,6 +158,7 @@ def worker_seed(cfg: PoolConfig, worker_id: int, *, restart: int = 0, session: i
 
 def make_worker(cfg: PoolConfig, worker_id: int, *, restart: int = 0, session: int = 0) -> RolloutWorker:
     """A rollout worker; `restart` and `session` select its random streams (see `worker_seed`)."""
-    return RolloutWorker(worker_id, cfg.env, cfg.network, cfg.exploration, cfg.population.policy_ids,
+    return RolloutWorker(worker_id, cfg.game_config, cfg.network, cfg.exploration, cfg.population.policy_ids,
                          cfg.rollout.games_per_worker,
-                         seed=worker_seed(cfg, worker_id, restart=restart, session=session))
+                         seed=worker_seed(cfg, worker_id, restart=restart, session=session),
+                         device=cfg.rollout.device)

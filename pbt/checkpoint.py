@@ -22,13 +22,21 @@ staging directory, fsynced, the manifest last, and only then renamed to
 atomically (temp file + ``os.replace``). Old checkpoints, including one that a
 new checkpoint of the same tag supersedes, are renamed to ``.trash-*`` and
 deleted only after the new one is published, so every ``ckpt-*`` directory is
-always complete and one always exists once the first commit is done.
+always complete and one always exists once the first commit is done. Only
+checkpoints older than the new one, which is first read back (manifest, every
+file with its size), are deleted, and never a damaged one (one that is
+reported instead: a resume must not lose it silently).
 `latest_checkpoint` returns the complete checkpoint with the highest sequence
 number (what ``LATEST`` names, unless a kill came between the two renames).
+`resume_checkpoint` is what a resume takes: the newest checkpoint, refused (naming
+the newest intact older one) when it is damaged, never an older one in silence.
+A write that fails (a full disk) is one CheckpointError naming the checkpoint and
+what is left to resume from; the staging directory goes.
 
 Why it is safe to load: every state file is read with
 ``torch.load(weights_only=True)``, which unpickles only tensors and plain
-containers. Numpy arrays are stored as a raw byte tensor plus a dtype marker
+containers, and only from inside its checkpoint directory (a manifest entry
+that is absolute, holds ``..`` or resolves outside through a symlink is refused). Numpy arrays are stored as a raw byte tensor plus a dtype marker
 and rebuilt on load, so no numpy globals need allow-listing.
 
 Usage (the driver)::
@@ -50,12 +58,14 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
 import re
 import secrets
 import shutil
+import sys
 import time
 from pathlib import Path
 from types import TracebackType
@@ -255,7 +265,24 @@ def read_manifest(ckpt: Path) -> dict[str, Any]:
                 and entry.get("kind") in ("state", "file")):
             raise CheckpointError(f"checkpoint {ckpt}: {MANIFEST} entry for {name!r} is "
                                   "malformed; the manifest is corrupted")
+        if not _inside_rel(entry["path"]):
+            raise CheckpointError(f"checkpoint {ckpt}: {MANIFEST} entry {name!r} has the path "
+                                  f"{entry['path']!r}, which is not a plain relative path inside "
+                                  "the checkpoint directory (absolute, '..' or empty parts); the "
+                                  "manifest is corrupted or was tampered with")
     return manifest
+
+
+def _inside_rel(rel: str) -> bool:
+    """Whether `rel` is a relative path of plain names (what `_claim` writes): no leading
+    '/', no '.', '..' or empty parts, no backslashes or NULs."""
+    return all(_NAME_PART.fullmatch(part) and part not in (".", "..") for part in rel.split("/"))
+
+
+def _confined(ckpt: Path, rel: str) -> bool:
+    """Whether ``ckpt/rel``, symlinks resolved, stays inside `ckpt`."""
+    base = os.path.realpath(ckpt)
+    return Path(os.path.realpath(ckpt / rel)).is_relative_to(base)
 
 
 def _seq_or_none(ckpt: Path) -> int | None:
@@ -263,6 +290,56 @@ def _seq_or_none(ckpt: Path) -> int | None:
         return read_manifest(ckpt)["seq"]
     except (CheckpointError, OSError):
         return None
+
+
+def _checkpoint_dirs(root: Path) -> list[Path]:
+    """Every ``ckpt-*`` directory under root, complete or damaged, in name order."""
+    if not root.is_dir():
+        return []
+    return sorted((c for c in root.iterdir() if c.name.startswith(CKPT_PREFIX) and c.is_dir()),
+                  key=_name_order)
+
+
+def _name_order(ckpt: Path) -> tuple[str, int, str]:
+    """Name order of checkpoint directories: tag, then the seq of a ``+<seq>`` name. The
+    runner's tags are zero-padded env steps, so this is the order they were reached in."""
+    return ckpt.name[len(CKPT_PREFIX):].partition(SAME_TAG_SEP)[0], _named_seq(ckpt) or 0, ckpt.name
+
+
+def _named_seq(ckpt: Path) -> int | None:
+    """The seq in a ``ckpt-<tag>+<seq>[-<hex>]`` name (None for a plain ``ckpt-<tag>``)."""
+    _, sep, rest = ckpt.name.partition(SAME_TAG_SEP)
+    digits = rest.split("-", 1)[0]
+    return int(digits) if sep and digits.isdigit() else None
+
+
+def _to_stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _io_reason(err: BaseException, where: Path) -> str:
+    """One line for a failed write: the OS's words for its errno, else the first line of the
+    message (torch's stream writer raises a RuntimeError without an errno: a full disk is
+    then told by the free space left)."""
+    if isinstance(err, OSError) and err.errno:
+        return os.strerror(err.errno)
+    text = str(err).strip()
+    text = re.sub(r"^\[enforce fail at [^\]]*\]\s*\.?\s*", "", text.splitlines()[0] if text else "")
+    text = text or type(err).__name__
+    if not isinstance(err, OSError):
+        try:
+            if shutil.disk_usage(where).free < (1 << 20):
+                return f"No space left on device ({text})"
+        except OSError:
+            pass
+    return text
+
+
+def _previous(root: Path) -> str:
+    """What a failed write left to resume from, for its error message."""
+    prev = latest_checkpoint(root)
+    return (f"the previous checkpoint {prev} is intact" if prev is not None
+            else "no earlier checkpoint exists")
 
 
 def _complete_checkpoints(root: Path) -> list[tuple[int, Path]]:
@@ -330,6 +407,15 @@ class StagedCheckpoint:
         if self._state == "open":
             self.abort()
 
+    def _write_failed(self, what: str, err: BaseException) -> CheckpointError:
+        """Abort (the staging directory goes) and say in one line what failed, and what is
+        still there to resume from."""
+        root = self.writer.root
+        reason = _io_reason(err, root)
+        self.abort()
+        return CheckpointError(f"checkpoint write failed at {root / (CKPT_PREFIX + self.tag)} "
+                               f"({what}): {reason}; {_previous(root)}")
+
     def _require_open(self, what: str) -> None:
         if self._state != "open":
             raise CheckpointError(f"{what}: checkpoint {self.tag!r} is already {self._state}")
@@ -355,8 +441,13 @@ class StagedCheckpoint:
         self._require_open("save_state")
         _check_name(name, "name")
         encoded = _encode(obj, name)  # before claiming: a TypeError leaves no entry behind
-        target = self._claim(name, name + ".pt", "state")
-        torch.save(encoded, target)
+        try:
+            target = self._claim(name, name + ".pt", "state")
+            torch.save(encoded, target)
+        except CheckpointError:
+            raise
+        except (OSError, RuntimeError) as err:  # torch's stream writer raises RuntimeError
+            raise self._write_failed(name + ".pt", err) from None
 
     def save_file(self, name: str, write: Callable[[Path], None]) -> None:
         """Let a component write its own file: ``write(path)`` must create `path`.
@@ -366,9 +457,18 @@ class StagedCheckpoint:
         """
         self._require_open("save_file")
         _check_name(name, "name")
-        target = self._claim(name, name, "file")
+        try:
+            target = self._claim(name, name, "file")
+        except OSError as err:
+            raise self._write_failed(name, err) from None
         try:
             write(target)
+        except CheckpointError:
+            del self._entries[name]
+            raise
+        except (OSError, RuntimeError) as err:
+            del self._entries[name]
+            raise self._write_failed(name, err) from None
         except BaseException:
             del self._entries[name]
             raise
@@ -399,15 +499,18 @@ class StagedCheckpoint:
                 raise TypeError(f"meta: expected a dict, got {type(meta).__name__}")
             root = self.writer.root
             files = {}
+            doing = "fsync of the files"  # for the message of a failed write
             for name, entry in self._entries.items():
                 size, digest = _sha256_and_fsync(self.path / entry["path"])
                 files[name] = {**entry, "size": size, "sha256": digest}
-            complete = _complete_checkpoints(root)
+            # after every seq in use, a damaged directory's (in its name) included
+            seqs = [s for s, _ in _complete_checkpoints(root)]
+            seqs += [s for c in _checkpoint_dirs(root) if (s := _named_seq(c)) is not None]
             manifest = {
                 "format": FORMAT,
                 "format_version": FORMAT_VERSION,
                 "tag": self.tag,
-                "seq": (complete[-1][0] + 1) if complete else 1,
+                "seq": max(seqs, default=0) + 1,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 "created_unix": time.time(),
                 "config": config,
@@ -418,6 +521,7 @@ class StagedCheckpoint:
                 text = json.dumps(manifest, indent=1)
             except (TypeError, ValueError) as err:
                 raise TypeError(f"config/meta must be JSON data: {err}") from None
+            doing = MANIFEST
             with (self.path / MANIFEST).open("w") as fh:
                 fh.write(text)
                 fh.flush()
@@ -435,18 +539,25 @@ class StagedCheckpoint:
                 final = root / f"{final.name}{SAME_TAG_SEP}{manifest['seq']}"
                 if final.exists():  # an uncommitted leftover cannot carry this seq
                     final = root / f"{final.name}-{secrets.token_hex(4)}"
+            doing = "rename into place"
             os.rename(self.path, final)
+        except OSError as err:
+            raise self._write_failed(doing, err) from None
         except BaseException:
             self.abort()
             raise
         _ACTIVE_STAGING.discard(self.path)
         self.path = final
         self._state = "committed"
-        _fsync_dir(root)
-        self.writer._publish(final)
-        for old in superseded:
-            self.writer._delete(old)
-        self.writer._prune(keep_also=final)
+        try:
+            _fsync_dir(root)
+            self.writer._publish(final)
+        except OSError as err:
+            # the checkpoint is complete and in place (readers take the highest seq); only
+            # LATEST, the name for people, is behind
+            self.writer.log(f"warning: checkpoint {final} is complete, but {root / LATEST} could "
+                            f"not be updated ({_io_reason(err, root)})")
+        self.writer._prune(final, superseded)
         return final
 
     def abort(self) -> None:
@@ -465,11 +576,13 @@ class CheckpointWriter:
     and half-deleted old checkpoints (hidden ``.staging-*`` / ``.trash-*``).
     """
 
-    def __init__(self, root: str | Path, keep: int = 2):
+    def __init__(self, root: str | Path, keep: int = 2, log: Callable[[str], None] | None = None):
         if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
             raise ValueError(f"keep: expected an int >= 1 (number of checkpoints kept), got {keep!r}")
         self.root = Path(root)
         self.keep = keep
+        self.log: Callable[[str], None] = log or _to_stderr
+        self._warned: set[str] = set()  # damaged checkpoints already reported
         self.root.mkdir(parents=True, exist_ok=True)
         self.clean_stale()
 
@@ -513,7 +626,11 @@ class CheckpointWriter:
             raise ValueError(f"tag: expected letters, digits, '_', '-', '.' (not leading), "
                              f"got {tag!r}")
         path = self.root / f"{STAGING_PREFIX}{tag}-{os.getpid()}-{secrets.token_hex(4)}"
-        path.mkdir(parents=True)
+        try:
+            path.mkdir(parents=True)
+        except OSError as err:
+            raise CheckpointError(f"checkpoint write failed at {self.root / (CKPT_PREFIX + tag)}: "
+                                  f"{_io_reason(err, self.root)}; {_previous(self.root)}") from None
         _ACTIVE_STAGING.add(path)
         return StagedCheckpoint(self, tag, path)
 
@@ -526,13 +643,35 @@ class CheckpointWriter:
         os.replace(tmp, self.root / LATEST)
         _fsync_dir(self.root)
 
-    def _prune(self, keep_also: Path) -> None:
-        complete = _complete_checkpoints(self.root)
-        doomed = [p for _, p in complete[:-self.keep] if p != keep_also]
+    def _prune(self, new: Path, superseded: Sequence[Path] = ()) -> None:
+        """Delete what the complete checkpoint `new` supersedes: older checkpoints beyond
+        `keep` and older ones of its tag. Only once `new` is verified complete (manifest
+        read back, every file there with its size), and only intact ones (manifest readable,
+        files present): a damaged checkpoint is never deleted, it is reported once."""
+        problem = checkpoint_problem(new, hashes=False)
+        if problem is not None:
+            self.log(f"warning: the new checkpoint does not verify ({problem}); no older "
+                     "checkpoint was deleted")
+            return
+        new_seq = read_manifest(new)["seq"]
+        older = [p for s, p in _complete_checkpoints(self.root) if s < new_seq and p != new]
+        doomed = [p for p in older if p in superseded]  # older ones of the same tag
+        older = [p for p in older if p not in doomed]
+        doomed += older[:max(len(older) - (self.keep - 1), 0)]
         for old in doomed:
-            self._delete(old)
+            if checkpoint_problem(old, hashes=False) is None:
+                self._delete(old)
+        for ckpt in _checkpoint_dirs(self.root):
+            if ckpt == new or ckpt.name in self._warned or not ckpt.exists():
+                continue
+            problem = checkpoint_problem(ckpt, hashes=False)
+            if problem is not None:
+                self._warned.add(ckpt.name)
+                self.log(f"warning: {problem}; this damaged checkpoint is left in place (never "
+                         "pruned): repair or delete it yourself")
 
     def _delete(self, ckpt: Path) -> None:
+        """Delete an old checkpoint (`_prune` decides which)."""
         # Rename first so no ckpt-* directory is ever half deleted.
         trash = self.root / f"{TRASH_PREFIX}{ckpt.name}-{secrets.token_hex(4)}"
         try:
@@ -627,11 +766,17 @@ class CheckpointReader:
         return _decode(raw)
 
 
-def _verify_files(ckpt: Path, manifest: dict[str, Any]) -> None:
+def _verify_files(ckpt: Path, manifest: dict[str, Any], hashes: bool = True) -> None:
+    """Every manifest entry is a regular file inside `ckpt` with its recorded size (and,
+    with `hashes`, its recorded sha256); one CheckpointError lists every problem."""
     problems = []
-    for _, entry in sorted(manifest["files"].items()):
+    for name, entry in sorted(manifest["files"].items()):
         rel = entry["path"]
         target = ckpt / rel
+        if not _confined(ckpt, rel):
+            problems.append(f"entry {name!r}: {rel!r} resolves to {os.path.realpath(target)}, "
+                            "outside the checkpoint directory (a symlink pointing out)")
+            continue
         if not target.is_file():
             problems.append(f"file {rel!r} is missing")
             continue
@@ -642,14 +787,25 @@ def _verify_files(ckpt: Path, manifest: dict[str, Any]) -> None:
         elif size > entry["size"]:
             problems.append(f"file {rel!r} is larger than written: {size} bytes, the manifest "
                             f"says {entry['size']}")
-        elif _sha256(target) != entry["sha256"]:
+        elif hashes and _sha256(target) != entry["sha256"]:
             problems.append(f"file {rel!r} is corrupted: its sha256 does not match the manifest")
     if problems:
         raise CheckpointError(f"checkpoint {ckpt}: " + "; ".join(problems))
 
 
+def _with_defaults(stored: Any, defaults: Any) -> Any:
+    """`stored` with the keys it lacks taken from `defaults` (nested mappings merged)."""
+    if not (isinstance(stored, dict) and isinstance(defaults, dict)):
+        return stored
+    out = {k: _with_defaults(v, defaults.get(k)) for k, v in stored.items()}
+    for k, v in defaults.items():
+        out.setdefault(k, v)
+    return out
+
+
 def open_checkpoint(path: str | Path, expected_config: dict[str, Any] | Any | None = None,
-                    ignore: Sequence[str] = ()) -> CheckpointReader:
+                    ignore: Sequence[str] = (), defaults: dict[str, Any] | None = None,
+                    verify_files: bool = True) -> CheckpointReader:
     """Open and verify a checkpoint; raises one CheckpointError naming the cause.
 
     `path`: a checkpoint directory, the checkpoints root, or the run's logdir
@@ -657,7 +813,11 @@ def open_checkpoint(path: str | Path, expected_config: dict[str, Any] | Any | No
     file's size and sha256, and, when `expected_config` (plain data or the
     config dataclass) is given, that the checkpoint's config equals it except
     for the dotted keys in `ignore` (an entry ``"logging."`` or ``"logging"``
-    ignores the whole section).
+    ignores the whole section). `defaults` (plain data, e.g. the config dataclass's
+    defaults): values of keys the stored config lacks, filled in before comparing, so a
+    key added to the config after the checkpoint was written compares as its default.
+    `verify_files=False` skips the size and sha256 checks of a checkpoint that
+    `resume_checkpoint(..., hashes=True)` has just verified.
     """
     if isinstance(ignore, str):
         raise TypeError(f"ignore: expected a sequence of dotted keys, got the str {ignore!r}")
@@ -673,13 +833,14 @@ def open_checkpoint(path: str | Path, expected_config: dict[str, Any] | Any | No
                                   f"{_root_of(p)}/{LATEST} and {_root_of(p)}/{CKPT_PREFIX}*)")
         ckpt = found
     manifest = read_manifest(ckpt)
-    _verify_files(ckpt, manifest)
+    if verify_files:
+        _verify_files(ckpt, manifest)
     if expected_config is not None:
         if dataclasses.is_dataclass(expected_config) and not isinstance(expected_config, type):
             expected_config = to_dict(expected_config)
         # Through JSON like the stored copy, so tuples equal lists and int keys equal str keys.
         now = json.loads(json.dumps(expected_config))
-        stored = manifest["config"]
+        stored = _with_defaults(manifest["config"], json.loads(json.dumps(defaults or {})))
         diffs = [k for k in config_diff(stored, now) if not _ignored(k, ignore)]
         if diffs:
             parts = [f"{k}: {_get_dotted(stored, k)!r} (checkpoint) vs {_get_dotted(now, k)!r} (now)"
@@ -688,3 +849,213 @@ def open_checkpoint(path: str | Path, expected_config: dict[str, Any] | Any | No
             raise CheckpointError(f"checkpoint {ckpt} was made with a different config: "
                                   + "; ".join(parts))
     return CheckpointReader(ckpt, manifest)
+
+
+# ---------------------------------------------------------------------------
+# What a resume may continue from.
+
+
+def checkpoint_problem(ckpt: str | Path, hashes: bool = True) -> str | None:
+    """None when `ckpt` is an intact checkpoint, else one line saying what is wrong.
+
+    Intact: the manifest parses, every entry stays inside the directory, and every file
+    has its recorded size and (with `hashes`) its recorded sha256.
+    """
+    ckpt = Path(ckpt)
+    try:
+        _verify_files(ckpt, read_manifest(ckpt), hashes)
+    except CheckpointError as err:
+        return str(err)
+    except OSError as err:
+        return f"checkpoint {ckpt}: cannot be read ({_io_reason(err, ckpt.parent)})"
+    return None
+
+
+def _latest_named(root: Path) -> Path | None:
+    """The directory ``root/LATEST`` names (it may be gone), or None without a usable LATEST."""
+    try:
+        name = (root / LATEST).read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if not name.startswith(CKPT_PREFIX) or name != Path(name).name:
+        return None
+    return root / name
+
+
+def _newest_dir(root: Path) -> Path | None:
+    """The newest checkpoint directory under root, damaged or not (even a deleted one that
+    LATEST still names), or None when there has never been one.
+
+    LATEST is rewritten after every commit, so it names the newest unless a kill came
+    between a commit's rename and that rewrite (then a complete checkpoint has a higher
+    seq). Without a usable LATEST, a damaged directory whose name sorts after the newest
+    complete checkpoint is the newest.
+    """
+    complete = _complete_checkpoints(root)
+    named = _latest_named(root)
+    if named is not None:
+        seq = _seq_or_none(named)
+        if seq is None:
+            return named  # damaged or gone: refused, never silently replaced by an older one
+        return complete[-1][1] if complete and complete[-1][0] > seq else named
+    dirs = _checkpoint_dirs(root)
+    if not complete:
+        return dirs[-1] if dirs else None
+    newest = complete[-1][1]
+    later = [d for d in dirs if _name_order(d) > _name_order(newest) and _seq_or_none(d) is None]
+    return later[-1] if later else newest
+
+
+def intact_older(ckpt: str | Path) -> Path | None:
+    """The newest fully verified checkpoint beside `ckpt` that is older than it, or None.
+
+    Older: a lower seq; for a damaged `ckpt` without a readable seq, every other checkpoint
+    when it is the newest of its root, else those before it in name order.
+    """
+    ckpt = Path(ckpt)
+    root = ckpt.parent
+    seq = _seq_or_none(ckpt) if ckpt.is_dir() else None
+    complete = _complete_checkpoints(root)
+    if seq is None and ckpt != _newest_dir(root):
+        candidates = [p for _, p in complete if _name_order(p) < _name_order(ckpt)]
+    else:
+        candidates = [p for s, p in complete if seq is None or s < seq]
+    for other in reversed(candidates):
+        if other != ckpt and checkpoint_problem(other) is None:
+            return other
+    return None
+
+
+def resume_hint(ckpt: str | Path) -> str:
+    """The end of a refusal of `ckpt`: the intact older checkpoint a resume can name."""
+    older = intact_older(ckpt)
+    if older is None:
+        return "; there is no intact older checkpoint to resume from"
+    return f"; the newest intact older checkpoint is {older}: resume from it with --resume {older}"
+
+
+def resume_checkpoint(path: str | Path, hashes: bool = False) -> Path:
+    """The checkpoint a resume of `path` continues from; never an older one in silence.
+
+    `path`: a checkpoint directory (used as is), or a run directory or checkpoints root
+    (its newest checkpoint, see `_newest_dir`). When that checkpoint is damaged (manifest
+    missing or garbled, an entry pointing outside it, a file missing or of the wrong size,
+    and with `hashes` a wrong sha256) the CheckpointError names it and the newest intact
+    older checkpoint, which the user may resume explicitly.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise CheckpointError(f"checkpoint path {p} does not exist")
+    if (p / MANIFEST).exists() or p.name.startswith(CKPT_PREFIX):
+        newest = p
+    else:
+        root = _root_of(p)
+        newest = _newest_dir(root)
+        if newest is None:
+            raise CheckpointError(f"no complete checkpoint under {p} (looked for {p}/{MANIFEST}, "
+                                  f"{root}/{LATEST} and {root}/{CKPT_PREFIX}*)")
+        if not newest.exists():
+            raise CheckpointError(f"checkpoint {newest}, the newest one ({root / LATEST} names it), "
+                                  f"is missing{resume_hint(newest)}")
+    problem = checkpoint_problem(newest, hashes)
+    if problem is not None:
+        raise CheckpointError(problem + resume_hint(newest))
+    return newest
+
+
+# ---------------------------------------------------------------------------
+# One run at a time in a run directory.
+
+LOCK_FILE = ".lock"
+
+
+class RunDirInUse(CheckpointError):
+    """Another run holds the run directory's lock."""
+
+
+def _holder_pid(fd: int) -> str:
+    try:
+        text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+    except OSError:
+        return "unknown"
+    return text if text.isdigit() else "unknown"
+
+
+class RunDirLock:
+    """An exclusive ``flock`` on ``<run_dir>/.lock``, which holds the holder's pid.
+
+    flock belongs to an open file description, so a second lock of the same directory
+    fails even in the same process. `release` (also on leaving a ``with`` block, or when
+    the object is collected) deletes the file and drops the lock; a process that dies
+    drops it with its descriptors.
+    """
+
+    def __init__(self, run_dir: str | Path):
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / LOCK_FILE
+        self._fd: int | None = None
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = _holder_pid(fd)
+                os.close(fd)
+                raise RunDirInUse(f"run directory {self.run_dir} is in use by another run "
+                                  f"(pid {pid})") from None
+            except BaseException:
+                os.close(fd)
+                raise
+            # the previous holder may have deleted the file on release between our open and
+            # our lock: then we hold an orphan and must lock the file now at the path
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        self._fd = fd
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def release(self) -> None:
+        """Delete the lock file and drop the lock (idempotent)."""
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            if os.path.samestat(os.fstat(fd), os.stat(self.path)):
+                os.unlink(self.path)  # while still locked: nobody locks the dying file
+        except OSError:
+            pass
+        os.close(fd)
+
+    def __enter__(self) -> RunDirLock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def run_dir_holder(run_dir: str | Path) -> str | None:
+    """The pid (as text, or "unknown") of a run holding `run_dir`'s lock; None when it is
+    free. Creates and changes nothing."""
+    try:
+        fd = os.open(Path(run_dir) / LOCK_FILE, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return _holder_pid(fd)
+    finally:
+        os.close(fd)  # also drops the shared lock the probe took
+    return None

@@ -11,6 +11,11 @@ override, a checkpoint's stored config) and is strict on purpose:
 - a value of the wrong type is an error naming the key, the expected type and
   the value (``env.colors: expected int, got 'five'``); ``true`` is not an
   int and ``1`` is not a bool;
+- every float must be finite: NaN, +-inf and literals that overflow (``1e400``) are
+  errors here, the one place every config float passes, so no range check has to
+  think about NaN (which fails no comparison);
+- YAML is read with `StrictLoader`: a key given twice in one mapping is an error
+  naming the dotted key and both lines (plain YAML keeps the last silently);
 - range checks live in each dataclass's ``__post_init__`` and raise
   `ConfigError` with the field name; `from_dict` prefixes the path.
 
@@ -26,6 +31,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import inspect
+import math
 import textwrap
 import types
 import typing
@@ -48,6 +54,10 @@ class ConfigError(ValueError):
     def with_prefix(self, prefix: str) -> ConfigError:
         key = f"{prefix}.{self.key}" if self.key else prefix
         return ConfigError(self.bare_message, key=key)
+
+
+class _NotFiniteError(ConfigError):
+    """A float field got NaN or +-inf (also "1e400", which parses as inf)."""
 
 
 def check(condition: bool, key: str, message: str) -> None:
@@ -85,6 +95,8 @@ def _convert_union(value: Any, tp: Any, key: str) -> Any:
             continue
         try:
             return _convert(value, arg, key)
+        except _NotFiniteError:
+            raise  # a float arm that got NaN / inf says so, not "expected float or null"
         except ConfigError:
             pass
     raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key)
@@ -115,15 +127,25 @@ def _convert_scalar(value: Any, tp: Any, key: str) -> Any:
             raise ConfigError(f"expected int, got {value!r}", key)
         return value
     if tp is float:
+        number: float | None = None
         if not isinstance(value, bool) and isinstance(value, (int, float)):
-            return float(value)
-        # YAML reads "1e-4" (no dot) as a string: accept it when it parses.
-        if isinstance(value, str):
             try:
-                return float(value)
+                number = float(value)
+            except OverflowError:  # an int beyond the float range
+                number = math.inf
+        elif isinstance(value, str):
+            # YAML reads "1e-4" (no dot) as a string: accept it when it parses.
+            try:
+                number = float(value)
             except ValueError:
                 pass
-        raise ConfigError(f"expected float, got {value!r}", key)
+        if number is None:
+            raise ConfigError(f"expected float, got {value!r}", key)
+        # The one place every config float passes: no field means anything by NaN or inf
+        # (NaN fails every range check silently; 1e400 parses as inf).
+        if not math.isfinite(number):
+            raise _NotFiniteError(f"must be a finite number, got {value!r}", key)
+        return number
     if isinstance(tp, type) and not isinstance(value, tp):
         raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key)
     return value
@@ -141,6 +163,10 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
             raise ConfigError(f"expected a mapping for {tp.__name__}, got {value!r}", key)
         return from_dict(tp, value, _prefix=key)
     if origin is Literal:
+        # YAML reads an unquoted `off` / `on` as false / true: take them as the option's name
+        # when the choices are strings that include it (e.g. `guard: {mode: off}`).
+        if isinstance(value, bool) and ("on" if value else "off") in get_args(tp):
+            value = "on" if value else "off"
         if not any(value == a and type(value) is type(a) for a in get_args(tp)):
             raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key)
         return value
@@ -203,26 +229,126 @@ def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+class StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader that refuses a key given twice in one mapping.
+
+    Plain YAML keeps the last of two equal keys, so a second ``lr:`` further down a file
+    would silently win. Before constructing a document this walks its node graph once
+    (aliases visited once, so a recursive or exponential alias structure costs linear
+    work) and raises `ConfigError` naming the dotted key and both lines.
+    """
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        _refuse_duplicate_keys(node)
+        return super().construct_document(node)
+
+
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+def _refuse_duplicate_keys(root: yaml.Node) -> None:
+    seen_nodes: set[int] = set()
+    stack: list[tuple[yaml.Node, str]] = [(root, "")]
+    while stack:
+        node, path = stack.pop()
+        if id(node) in seen_nodes:
+            continue
+        seen_nodes.add(id(node))
+        if isinstance(node, yaml.SequenceNode):
+            stack.extend((child, f"{path}[{i}]") for i, child in enumerate(node.value))
+        elif isinstance(node, yaml.MappingNode):
+            first_line: dict[tuple[str, str], int] = {}
+            for key_node, value_node in node.value:
+                if isinstance(key_node, yaml.ScalarNode) and key_node.tag != _MERGE_TAG:
+                    name = (key_node.tag, key_node.value)
+                    dotted = f"{path}.{key_node.value}" if path else str(key_node.value)
+                    line = key_node.start_mark.line + 1
+                    if name in first_line:
+                        raise ConfigError(f"duplicate key at line {line} (first given at line "
+                                          f"{first_line[name]}); a key may appear once", dotted)
+                    first_line[name] = line
+                    stack.append((value_node, dotted))
+                else:
+                    stack.append((value_node, path))
+
+
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    """One line for a YAML error: what is wrong and where (PyYAML's text spans lines)."""
+    if isinstance(err, yaml.MarkedYAMLError) and err.problem:
+        mark = err.problem_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        context = ""
+        if err.context:
+            cm = err.context_mark
+            started = f" started at line {cm.line + 1}, column {cm.column + 1}" if cm is not None else ""
+            context = f" ({err.context}{started})"
+        return f"{err.problem}{where}{context}"
+    return " ".join(str(err).split())
+
+
+def parse_yaml(text: str) -> Any:
+    """`text` parsed with `StrictLoader`; ConfigError (one line) for invalid YAML."""
+    try:
+        return yaml.load(text, Loader=StrictLoader)  # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"not valid YAML: {_yaml_problem(err)}") from None
+
+
 def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[str, Any]:
     """Apply ``key.sub=value`` strings (value parsed as YAML) to plain data."""
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not of the form key=value")
         key, raw = item.split("=", 1)
-        _set_dotted(data, key.strip(), yaml.safe_load(raw))
+        key = key.strip()
+        try:
+            value = parse_yaml(raw)
+        except ConfigError as err:
+            raise (err.with_prefix(key) if err.key else ConfigError(err.bare_message, key)) from None
+        _set_dotted(data, key, value)
     return data
 
 
+MAX_CONFIG_BYTES = 16 * 2**20
+"""Largest config file read (configs are a few kB; a bigger file is not a config)."""
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
+    """A YAML config file's top-level mapping ({} for an empty file).
+
+    Every way the file can be unusable is one ConfigError line starting with the path:
+    missing, not a regular file (a directory, a device), unreadable, too big, not UTF-8,
+    not valid YAML, a key given twice, a top level that is not a mapping.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
-    with path.open() as fh:
-        data = yaml.safe_load(fh)
+    try:
+        if not path.exists():
+            raise ConfigError(f"{path}: file not found")
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a directory, not a YAML file")
+        if not path.is_file():
+            raise ConfigError(f"{path}: not a regular file")
+        size = path.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: {size} bytes, more than a config file has "
+                              f"(limit {MAX_CONFIG_BYTES} bytes)")
+        raw = path.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err.strerror or err}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset "
+                          f"{err.start})") from None
+    try:
+        data = parse_yaml(text)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
+        raise ConfigError(f"{path}: top level must be a mapping of config keys, got "
+                          f"{type(data).__name__}")
     return data
 
 

@@ -20,9 +20,14 @@ import numpy as np
 import torch
 
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, State
-from envs.hanabi import HanabiConfig
+from envs.factory import EnvConfig, make_vec_env
 from pbt.core import policy_name
 from pbt.rollout import RolloutWorker
+
+MAX_SEED = 2**32 - 1
+"""Largest evaluation seed (the smallest is 0, as for every env seed). Chunk k of a pairing
+plays env seed ``seed * 1000 + k``, which also seeds a torch generator (at most 2^64 - 1);
+32 bits keep every chunk's seed far inside that for any number of games."""
 
 
 @dataclass
@@ -94,12 +99,12 @@ class PaddedStateNet:
         return q, (h_out, c_out)
 
 
-def _worker_for(env_cfg: HanabiConfig, net_cfgs: Mapping[int, NetworkConfig], weights: Mapping[int, Any],
-                ids: Sequence[int], n: int, seed: int) -> RolloutWorker:
-    """A greedy evaluation worker holding `ids`' networks, each of its own size."""
+def _worker_for(env_cfg: EnvConfig, net_cfgs: Mapping[int, NetworkConfig], weights: Mapping[int, Any],
+                ids: Sequence[int], n: int, seed: int, device: str | torch.device = "cpu") -> RolloutWorker:
+    """A greedy evaluation worker holding `ids`' networks, each of its own size, on `device`."""
     cfgs = [net_cfgs[pid] for pid in ids]
     worker = RolloutWorker(-1, env_cfg, cfgs[0], ExplorationConfig(mode="greedy"), ids, n, seed=seed,
-                           record=False)
+                           record=False, device=device)
     if any(c != cfgs[0] for c in cfgs[1:]):
         layers = max(c.lstm_layers for c in cfgs)
         hidden = max(c.lstm_hidden for c in cfgs)
@@ -107,7 +112,7 @@ def _worker_for(env_cfg: HanabiConfig, net_cfgs: Mapping[int, NetworkConfig], we
         for pid, cfg in zip(ids, cfgs, strict=True):
             net = RecurrentQNet(env.obs_dim, env.num_actions, env.hand_size, cfg) if cfg != cfgs[0] \
                 else worker.nets[pid]
-            worker.nets[pid] = PaddedStateNet(net.eval(), layers, hidden)  # type: ignore[assignment]
+            worker.nets[pid] = PaddedStateNet(net.to(worker.device).eval(), layers, hidden)  # type: ignore[assignment]
         worker.h, worker.c = worker.nets[ids[0]].initial_state(2 * n)  # [L_max, 2N, H_max]
     for pid in ids:
         worker.nets[pid].load_state_dict(weights[pid])
@@ -115,20 +120,25 @@ def _worker_for(env_cfg: HanabiConfig, net_cfgs: Mapping[int, NetworkConfig], we
     return worker
 
 
-def play_pairs(env_cfg: HanabiConfig, net_cfg: NetworkConfig, weights: Mapping[int, Any],
+def play_pairs(env_cfg: EnvConfig, net_cfg: NetworkConfig, weights: Mapping[int, Any],
                pairs: Sequence[tuple[int, int]], games: int, seed: int, batch: int = 256,
                progress: Callable[[int, int], None] | None = None,
-               net_cfgs: Mapping[int, NetworkConfig] | None = None) -> dict[tuple[int, int], PairResult]:
+               net_cfgs: Mapping[int, NetworkConfig] | None = None,
+               device: str | torch.device = "cpu") -> dict[tuple[int, int], PairResult]:
     """Play `games` greedy games for each ordered pair of policy ids.
 
     `weights[pid]` is a network state_dict; its network has the sizes
     `net_cfgs[pid]` where given, else `net_cfg`. Games are played in chunks
     of at most `batch` parallel games; chunk k of every pairing uses env seed
     ``seed * 1000 + k``, so all pairings see the same decks (for the same
-    moves). `progress(games_done, games_total)` is called after each chunk.
+    moves). `progress(games_done, games_total)` is called after each chunk. `device`: where
+    the networks act ('cpu', 'cuda', or 'auto' as `pbt.rollout.RolloutConfig.device`; greedy
+    moves are the same up to floating-point ties).
     """
     if games < 1 or batch < 1:
         raise ValueError(f"play_pairs: games and batch must be >= 1, got games={games}, batch={batch}")
+    if not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"play_pairs: seed must be in [0, {MAX_SEED}], got {seed}")
     missing = sorted({p for pair in pairs for p in pair} - set(weights))
     if missing:
         raise ValueError(f"play_pairs: pairs name policies {missing} that `weights` lacks "
@@ -143,7 +153,7 @@ def play_pairs(env_cfg: HanabiConfig, net_cfg: NetworkConfig, weights: Mapping[i
         scores, lengths, moves, bombed = [], [], [], []
         for k, start in enumerate(range(0, games, batch)):
             n = min(batch, games - start)
-            worker = _worker_for(env_cfg, cfgs, weights, ids, n, seed * 1000 + k)
+            worker = _worker_for(env_cfg, cfgs, weights, ids, n, seed * 1000 + k, device)
             games_ = worker.play_one_game_per_slot(pair)
             scores.append(games_.scores)
             lengths.append(games_.lengths)
@@ -197,18 +207,18 @@ def summarize(results: Mapping[tuple[int, int], PairResult], n_members: int, br:
     return out
 
 
-def evaluation_report(env_cfg: HanabiConfig, net_cfg: NetworkConfig, weights: Mapping[int, Any],
-                      n_members: int, br: int | None, games: int, seed: int, figures: bool
-                      ) -> tuple[dict[str, float], dict[str, bytes]]:
+def evaluation_report(env_cfg: EnvConfig, net_cfg: NetworkConfig, weights: Mapping[int, Any],
+                      n_members: int, br: int | None, games: int, seed: int, figures: bool,
+                      device: str | torch.device = "cpu") -> tuple[dict[str, float], dict[str, bytes]]:
     """A training run's periodic evaluation: scalars (`summarize`) and, if `figures`, the XP
-    matrix and conditional action matrices as PNG bytes by TensorBoard tag."""
-    from envs.hanabi import HanabiVecEnv
+    matrix and conditional action matrices as PNG bytes by TensorBoard tag; played on `device`."""
     from pbt.analysis import eval_figures
 
-    results = play_pairs(env_cfg, net_cfg, weights, population_pairs(n_members, br), games, seed)
+    results = play_pairs(env_cfg, net_cfg, weights, population_pairs(n_members, br), games, seed,
+                         device=device)
     images: dict[str, bytes] = {}
     if figures:
-        env = HanabiVecEnv(env_cfg, 1, seed=0)
+        env = make_vec_env(env_cfg, 1, seed=0)
         names = {p: policy_name(p, n_members) for p in sorted(weights)}
         images = eval_figures(results, names, env.move_names())
         env.close()

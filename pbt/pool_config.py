@@ -7,13 +7,16 @@ key with its type, default and meaning.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Literal, Optional
 
 from agents.learner import LearnerConfig
 from agents.r2d2 import ExplorationConfig, NetworkConfig
+from envs.factory import EnvConfig, game_config
 from envs.hanabi import HanabiConfig
-from pbt.config import ConfigError, check
+from envs.signal_game import SignalGameConfig
+from pbt.config import ConfigError, check, to_dict
+from pbt.evaluation import MAX_SEED as MAX_EVAL_SEED
 from pbt.rollout import RolloutConfig
 from pbt.schedule import FlowConfig, PopulationConfig
 from replay.prioritized import ReplayConfig
@@ -50,6 +53,8 @@ class EvalConfig:
     def __post_init__(self) -> None:
         check(self.every_env_steps >= 0, "every_env_steps", "must be >= 0")
         check(self.games >= 1, "games", "must be >= 1")
+        check(0 <= self.seed <= MAX_EVAL_SEED, "seed",
+              f"must be in [0, {MAX_EVAL_SEED}] (env seeds are >= 0), got {self.seed}")
 
 
 @dataclass
@@ -87,11 +92,16 @@ class RayConfig:
     """Placement on a Ray cluster (ignored by `runtime: serial`)."""
 
     address: Optional[str] = None
-    """Cluster address; null starts a local Ray instance (the CLI's --address overrides)."""
+    """Cluster address ('auto': the cluster this machine is part of, as inside `ray job submit`);
+    null starts a new local Ray instance bound to 127.0.0.1, even where a `ray start` cluster runs
+    (the CLI's --address overrides)."""
     local_num_cpus: int = 0
     """CPUs of the local Ray instance when one is started (0 = Ray's own count)."""
     worker_num_cpus: float = 1.0
     """CPUs reserved per rollout worker."""
+    worker_num_gpus: float = 0.0
+    """GPUs reserved per rollout worker (fractions allowed, e.g. 0.25: four workers share a GPU;
+    0 = the workers see no GPU). Needed for rollout.device 'cuda' under Ray."""
     learner_num_cpus: float = 1.0
     """CPUs reserved per learner (n members + BR learners)."""
     learner_num_gpus: float = 0.0
@@ -105,11 +115,21 @@ class RayConfig:
     reports which actor and rebuilds it (never waits silently)."""
     spread_workers: bool = True
     """Place rollout workers on different nodes where possible (SPREAD scheduling)."""
+    wait_for_autoscaler: bool = False
+    """false: a run the cluster can never hold (fewer CPUs / GPUs in all than the run reserves,
+    or no node big enough for one learner or worker) stops at start-up with an error. true: it
+    waits up to call_timeout_s for an autoscaler to add nodes (a `ray up` cluster)."""
 
     def __post_init__(self) -> None:
         check(self.local_num_cpus >= 0, "local_num_cpus", "must be >= 0")
-        check(self.worker_num_cpus >= 0, "worker_num_cpus", "must be >= 0")
-        check(self.learner_num_cpus >= 0, "learner_num_cpus", "must be >= 0")
+        for key in ("worker_num_cpus", "worker_num_gpus", "learner_num_cpus", "learner_num_gpus"):
+            amount = getattr(self, key)
+            check(amount >= 0, key, f"must be >= 0, got {amount}")
+            # Ray refuses a fraction finer than 1e-4 only when the actor is created
+            check(amount == 0 or amount >= 1e-4, key,
+                  f"must be 0 or >= 0.0001 (Ray's resource precision), got {amount}")
+        check(self.learner_torch_threads >= 1, "learner_torch_threads",
+              f"must be >= 1, got {self.learner_torch_threads}")
         check(self.worker_max_restarts >= 0, "worker_max_restarts", "must be >= 0")
         check(self.call_timeout_s > 0, "call_timeout_s", "must be > 0")
 
@@ -125,8 +145,14 @@ class PoolConfig:
     runtime: Literal["serial", "ray"] = "ray"
     """'ray': actors on a local or remote Ray cluster. 'serial': the same objects in one process
     (debugging, tests)."""
+    game: Literal["hanabi", "signal"] = "hanabi"
+    """The game trained on: 'hanabi' (the `env` section) or 'signal', the small signalling
+    game of envs/signal_game.py (the `signal` section; docs/signal_game.md). The other
+    game's section is unused."""
     env: HanabiConfig = field(default_factory=HanabiConfig)
-    """The Hanabi variant and its Other-Play / hidden-last-action options."""
+    """The Hanabi variant and its Other-Play / hidden-last-action options (game: hanabi)."""
+    signal: SignalGameConfig = field(default_factory=SignalGameConfig)
+    """The signalling game's size, payoffs and Other-Play (game: signal)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """Recurrent Q-network shared by every policy (members and BR)."""
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
@@ -168,6 +194,19 @@ class PoolConfig:
               f"must be >= flow.warmup_episodes ({self.flow.warmup_episodes})")
         if self.eval.every_env_steps and self.eval.every_env_steps < self.rollout.games_per_worker:
             raise ConfigError("must be 0 or at least rollout.games_per_worker", "eval.every_env_steps")
+
+    @property
+    def game_config(self) -> EnvConfig:
+        """The selected game's env config: `env` (hanabi) or `signal`."""
+        return game_config(self)
+
+
+def config_defaults() -> dict:
+    """The default config as plain data: what a key missing from an older checkpoint's
+    stored config means (`pbt.checkpoint.open_checkpoint`'s ``defaults``). Field by field:
+    the defaults taken together need not pass PoolConfig's cross-field checks."""
+    return {f.name: to_dict(f.default_factory() if f.default is MISSING else f.default)  # type: ignore[misc]
+            for f in fields(PoolConfig)}
 
 
 # Keys that may change between a checkpoint and its resume: they affect how long and how

@@ -19,6 +19,7 @@ so the run never waits silently on a dead actor.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -40,14 +41,41 @@ from ray.exceptions import (
 from pbt.builder import EnvDims, PolicyBuffers, make_buffers, make_learner, make_worker, sample_key
 from pbt.core import Episode, EpisodeBatch, Match, RolloutStats, Snapshot, destinations, policy_name
 from pbt.evaluation import evaluation_report
+from pbt.placement import FIX, Demand, PlacementError
 from pbt.pool_config import PoolConfig
-from pbt.runner import RunnerBase
+from pbt.runner import RunnerBase, StopOnInterrupt
 from pbt.snapshots import SnapshotStore
 from pbt.tb_logger import TBLogger
 
 
 def _set_threads(n: int) -> None:
     torch.set_num_threads(max(int(n), 1))
+
+
+@contextlib.contextmanager
+def _loopback_only():
+    """While a local instance starts, make Ray keep 127.0.0.1 as its node address.
+
+    On Linux, Ray 2.61 replaces a loopback node address (`_node_ip_address="127.0.0.1"`) by the
+    machine's routable one, and its servers then listen there (GCS and raylet on every
+    interface). `RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`, Ray's switch for single-machine
+    instances, keeps the loopback address, and then every Ray process binds 127.0.0.1. The
+    processes Ray starts inherit the variable; this process reads Ray's constant, computed
+    when `ray` was imported, so it is set for the start too. Both are restored afterwards.
+    """
+    from ray._private import ray_constants
+
+    key = ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR
+    env, flag = os.environ.get(key), ray_constants.ENABLE_RAY_CLUSTER
+    os.environ[key], ray_constants.ENABLE_RAY_CLUSTER = "0", False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = flag
+        if env is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = env
 
 
 # ------------------------------------------------------------------ actors
@@ -247,7 +275,7 @@ class RolloutActor:
 def _remote_eval(cfg: PoolConfig, weights: dict[int, Any]):
     _set_threads(1)
     pop = cfg.population
-    return evaluation_report(cfg.env, cfg.network, weights, pop.n_members, pop.br, cfg.eval.games,
+    return evaluation_report(cfg.game_config, cfg.network, weights, pop.n_members, pop.br, cfg.eval.games,
                              cfg.eval.seed, cfg.eval.figures)
 
 
@@ -271,26 +299,32 @@ class RayRunner(RunnerBase):
         self._started_ray = False
         self._replays_rebuilt_at = -math.inf  # when a replay actor was last rebuilt (monotonic)
         address = address or cfg.ray.address
-        need_cpus = (cfg.rollout.num_workers * cfg.ray.worker_num_cpus
-                     + len(self.policy_ids) * cfg.ray.learner_num_cpus)
+        self.demand = Demand.of(cfg)
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
             if address:
-                ray.init(address=address, **kwargs)
+                # joins a running cluster, whose nodes declared their own CPUs and GPUs
+                try:
+                    ray.init(address=address, **kwargs)
+                except (ConnectionError, ValueError) as err:  # no cluster there, or a bad address
+                    self.release()
+                    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    raise PlacementError(f"ray address {address!r}: cannot join a Ray cluster there "
+                                         f"({first})") from None
             else:
-                # Ray's CPUs are reservations: a local instance gets at least what the run
-                # reserves, so no actor waits forever for a CPU that will never come.
+                # "local": a new instance even where a `ray start` cluster runs (address=None
+                # would join it, or fail on num_cpus); Ray's CPUs are reservations, so a local
+                # instance gets at least what the run reserves
                 kwargs["num_cpus"] = cfg.ray.local_num_cpus or max(os.cpu_count() or 1,
-                                                                   math.ceil(need_cpus))
-                ray.init(**kwargs)
+                                                                   math.ceil(self.demand.cpus))
+                if os.environ.get("RAY_ADDRESS"):
+                    self.log(f"note: RAY_ADDRESS is set ({os.environ['RAY_ADDRESS']}, as inside `ray job "
+                             "submit`) but ray.address is null: starting a local Ray; pass --address auto "
+                             "to join that cluster")
+                with _loopback_only():
+                    ray.init(address="local", _node_ip_address="127.0.0.1", **kwargs)
             self._started_ray = True
-        have = ray.cluster_resources().get("CPU", 0.0)
-        if have < need_cpus:
-            self.log(f"warning: the run reserves {need_cpus:g} CPUs ({cfg.rollout.num_workers} workers x "
-                     f"ray.worker_num_cpus {cfg.ray.worker_num_cpus:g} + {len(self.policy_ids)} learners x "
-                     f"ray.learner_num_cpus {cfg.ray.learner_num_cpus:g}) but the cluster has {have:g} now; "
-                     "actors wait for more nodes (autoscaler) and the run stops if they are not placed "
-                     f"within ray.call_timeout_s ({cfg.ray.call_timeout_s:g} s)")
+        self._check_fits()
         self._cfg_ref = ray.put(cfg)  # shared by the evaluation tasks
         self.store = SnapshotStoreActor.remote()
         self.logger = LoggerActor.remote(str(self.logdir / "tb"))
@@ -298,18 +332,33 @@ class RayRunner(RunnerBase):
         self.learners = {pid: self._new_learner(pid) for pid in self.policy_ids}
         self.workers = {w: self._new_worker(w) for w in range(cfg.rollout.num_workers)}
         self._wait_placed()
-        ray.get([lrn.publish.remote() for lrn in self.learners.values()])
+        ray.get([lrn.publish.remote() for lrn in self.learners.values()], timeout=cfg.ray.call_timeout_s)
         self.worker_pids: dict[int, int] = {}
         self.inflight: dict[Any, _Call] = {}
         if self.resume_from is not None:
             self.restore(self.resume_from)
-        for pid, v in ray.get(self.store.versions.remote()).items():
+        for pid, v in ray.get(self.store.versions.remote(), timeout=cfg.ray.call_timeout_s).items():
             self.coord.record_publish(pid, v)
         self.matches = self.coord.matches()
         self.replay_rebuilds = 0
         self.learner_rebuilds = 0
         # called once per loop iteration with the runner (tests inject faults through this)
         self.on_tick: list[Callable[[RayRunner], None]] = []
+
+    def _check_fits(self) -> None:
+        """Stop at once (PlacementError) when the cluster can never hold the run, unless
+        ray.wait_for_autoscaler says nodes will come."""
+        nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+        short = self.demand.shortfall(ray.cluster_resources(), nodes)
+        if short is None:
+            return
+        if not self.cfg.ray.wait_for_autoscaler:
+            if self._started_ray:
+                ray.shutdown()
+                self._started_ray = False
+            raise PlacementError(f"{short}; {FIX}")
+        self.log(f"warning: {short}; waiting up to ray.call_timeout_s ({self.cfg.ray.call_timeout_s:g} s) "
+                 "for the autoscaler to add nodes (ray.wait_for_autoscaler)")
 
     def _wait_placed(self) -> None:
         """Every actor answers within ray.call_timeout_s, or the run stops and says which."""
@@ -318,13 +367,17 @@ class RayRunner(RunnerBase):
         refs = {a.pid.remote(): name for name, a in actors.items()}
         ready, pending = ray.wait(list(refs), num_returns=len(refs), timeout=self.cfg.ray.call_timeout_s)
         if pending:
+            # the message needs Ray, which shutdown() may stop
             names = ", ".join(sorted(refs[r] for r in pending))
+            total, free = ray.cluster_resources(), ray.available_resources()
+            message = (f"{names} not placed after {self.cfg.ray.call_timeout_s:g} s (ray.call_timeout_s): "
+                       f"the run needs {self.demand.describe()}; the cluster has "
+                       f"{total.get('CPU', 0):g} CPUs and {total.get('GPU', 0):g} GPUs in all, "
+                       f"{free.get('CPU', 0):g} CPUs and {free.get('GPU', 0):g} GPUs free now; {FIX}")
+            # nothing was logged yet: shutdown() need not wait for a logger that may still be starting
+            ray.kill(self.logger, no_restart=True)
             self.shutdown()
-            raise RuntimeError(
-                f"{names} not started after {self.cfg.ray.call_timeout_s:g} s: the cluster has "
-                f"{ray.cluster_resources().get('CPU', 0):g} CPUs / {ray.cluster_resources().get('GPU', 0):g} "
-                "GPUs for the ray.worker_num_cpus / ray.learner_num_cpus / ray.learner_num_gpus "
-                "the run reserves; lower them or add nodes")
+            raise PlacementError(message)
         ray.get(ready)
 
     # ----------------------------------------------------------- factories
@@ -332,14 +385,13 @@ class RayRunner(RunnerBase):
         return ReplayActor.remote(self.cfg, pid)
 
     def _new_learner(self, pid: int):
-        r = self.cfg.ray
-        return LearnerActor.options(num_cpus=r.learner_num_cpus, num_gpus=r.learner_num_gpus).remote(
+        return LearnerActor.options(**Demand.of(self.cfg).learner_resources()).remote(
             self.cfg, pid, self.dims, self.replays[pid], self.store)
 
     def _new_worker(self, w: int):
         r = self.cfg.ray
-        opts: dict[str, Any] = {"num_cpus": r.worker_num_cpus, "max_restarts": r.worker_max_restarts,
-                                "max_task_retries": 0}
+        opts: dict[str, Any] = {**Demand.of(self.cfg).worker_resources(),
+                                "max_restarts": r.worker_max_restarts, "max_task_retries": 0}
         if r.spread_workers:
             opts["scheduling_strategy"] = "SPREAD"
         # the config goes by value (small, inlined in the creation task): Ray re-runs the
@@ -348,29 +400,31 @@ class RayRunner(RunnerBase):
 
     # --------------------------------------------------------------- hooks
     def learner_states(self) -> dict[int, dict[str, Any]]:
-        return dict(zip(self.learners, ray.get([a.state_dict.remote() for a in self.learners.values()]),
-                        strict=True))
+        return dict(zip(self.learners, ray.get([a.state_dict.remote() for a in self.learners.values()],
+                                               timeout=self.cfg.ray.call_timeout_s), strict=True))
 
     def buffer_states(self) -> dict[int, dict[str, Any]]:
-        return dict(zip(self.replays, ray.get([a.state_dict.remote() for a in self.replays.values()]),
-                        strict=True))
+        return dict(zip(self.replays, ray.get([a.state_dict.remote() for a in self.replays.values()],
+                                              timeout=self.cfg.ray.call_timeout_s), strict=True))
 
     def buffer_counts(self) -> dict[int, dict[str, int]]:
         return dict(zip(self.replays, ray.get([a.counts.remote() for a in self.replays.values()],
                                               timeout=self.cfg.ray.call_timeout_s), strict=True))
 
     def store_state(self) -> dict[str, Any]:
-        return ray.get(self.store.state_dict.remote())
+        return ray.get(self.store.state_dict.remote(), timeout=self.cfg.ray.call_timeout_s)
 
     def load_components(self, learners, buffers, store) -> None:
         calls = [self.learners[p].load_state_dict.remote(s) for p, s in learners.items()]
         if buffers is not None:
             calls += [self.replays[p].load_state_dict.remote(s) for p, s in buffers.items()]
         calls.append(self.store.load_state_dict.remote(store))
-        ray.get(calls)
+        timeout = self.cfg.ray.call_timeout_s
+        ray.get(calls, timeout=timeout)
         # a learner rebuilt in an earlier session published past its update count
-        held = ray.get(self.store.versions.remote())
-        ray.get([a.set_version_floor.remote(held.get(p, -1)) for p, a in self.learners.items()])
+        held = ray.get(self.store.versions.remote(), timeout=timeout)
+        ray.get([a.set_version_floor.remote(held.get(p, -1)) for p, a in self.learners.items()],
+                timeout=timeout)
 
     def log_scalars(self, step: int, scalars: dict[str, float]) -> None:
         self.logger.scalars.remote(step, scalars)
@@ -505,12 +559,13 @@ class RayRunner(RunnerBase):
     def _checkpoint_reader(self):
         from pbt.checkpoint import latest_checkpoint, open_checkpoint
         from pbt.config import to_dict
-        from pbt.pool_config import RESUME_MAY_CHANGE
+        from pbt.pool_config import RESUME_MAY_CHANGE, config_defaults
 
         path = latest_checkpoint(self.ckpt_root)
         if path is None:
             return None
-        return open_checkpoint(path, expected_config=to_dict(self.cfg), ignore=RESUME_MAY_CHANGE)
+        return open_checkpoint(path, expected_config=to_dict(self.cfg), ignore=RESUME_MAY_CHANGE,
+                               defaults=config_defaults())
 
     def _rebuild_learner(self, pid: int, reason: str) -> None:
         name = policy_name(pid, self.n)
@@ -522,7 +577,8 @@ class RayRunner(RunnerBase):
         self.learners[pid] = actor = self._new_learner(pid)
         reader = self._checkpoint_reader()
         if reader is not None:
-            ray.get(actor.load_state_dict.remote(reader.load_state(f"learner_{pid}")))
+            ray.get(actor.load_state_dict.remote(reader.load_state(f"learner_{pid}")),
+                    timeout=self.cfg.ray.call_timeout_s)
             src = f"checkpoint {reader.path.name}"
         else:
             src = "scratch (no checkpoint yet)"
@@ -572,7 +628,8 @@ class RayRunner(RunnerBase):
         self._replays_rebuilt_at = time.monotonic()
         reader = self._checkpoint_reader()
         if reader is not None and reader.meta.get("replay_saved"):
-            ray.get(actor.load_state_dict.remote(load_state(reader.file(f"replay_{pid}.npz"))))
+            ray.get(actor.load_state_dict.remote(load_state(reader.file(f"replay_{pid}.npz"))),
+                    timeout=self.cfg.ray.call_timeout_s)
             src = f"checkpoint {reader.path.name}"
         else:
             src = "empty"
@@ -637,7 +694,8 @@ class RayRunner(RunnerBase):
         self.inflight[ref] = _Call("eval", 0, time.monotonic())
 
     def _weights(self) -> dict[int, Any]:
-        return {p: s.weights for p, s in ray.get(self.store.get.remote()).items()}
+        return {p: s.weights for p, s in ray.get(self.store.get.remote(),
+                                                   timeout=self.cfg.ray.call_timeout_s).items()}
 
     def _refresh_replay_metrics(self) -> None:
         try:
@@ -655,38 +713,53 @@ class RayRunner(RunnerBase):
                  f"{len(ray.nodes())} node(s), {ray.cluster_resources().get('CPU', 0):.0f} CPUs")
         last_replay = 0.0
         try:
-            while self.budget_left():
-                self._submit()
-                ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
-                for ref in ready:
-                    self._handle(ref, self.inflight.pop(ref))
-                self._check_timeouts()
-                if self.eval_due():
-                    self._start_eval()
-                if time.monotonic() - last_replay > self.cfg.logging.tb_every_s:
-                    self._refresh_replay_metrics()
-                    last_replay = time.monotonic()
-                self.periodic()
-                for hook in self.on_tick:
-                    hook(self)
+            # Ray's own processes block SIGINT, so a Ctrl-C reaches only this driver: the loop
+            # stops between iterations, and the checkpoint drains the calls in flight first
+            with StopOnInterrupt(self.log) as stop:
+                while self.budget_left() and not stop.requested:
+                    self._submit()
+                    ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
+                    for ref in ready:
+                        self._handle(ref, self.inflight.pop(ref))
+                    self._check_timeouts()
+                    if self.eval_due():
+                        self._start_eval()
+                    if time.monotonic() - last_replay > self.cfg.logging.tb_every_s:
+                        self._refresh_replay_metrics()
+                        last_replay = time.monotonic()
+                    self.periodic()
+                    for hook in self.on_tick:
+                        hook(self)
+                if stop.requested:
+                    stop.writing = True
+                    self._drain()
+                    self.checkpoint_on_interrupt(stop)
             return self.finish()
         except BaseException:
             self.shutdown()
             raise
+        finally:
+            self.release()
 
     def finish(self) -> dict[str, Any]:
+        timeout = self.cfg.ray.call_timeout_s
         self._drain()
         for pid, actor in self.learners.items():
-            self.coord.record_publish(pid, ray.get(actor.publish.remote()))
+            self.coord.record_publish(pid, ray.get(actor.publish.remote(), timeout=timeout))
         self._refresh_replay_metrics()
-        self.on_eval(*ray.get(_remote_eval.options(num_cpus=0).remote(self._cfg_ref, self._weights())))
-        self.periodic(force=True)
-        path = self.checkpoint(final=True)
+        # the final checkpoint first (once; not again if nothing changed since the last one),
+        # so a failing evaluation loses nothing
+        path = self.checkpoint_if_changed(final=True)
+        self.on_eval(*ray.get(_remote_eval.options(num_cpus=0).remote(self._cfg_ref, self._weights()),
+                              timeout=timeout))
+        self.periodic(force=True, checkpoint=False)
         by_worker: dict[int, int] = {}
-        for counts in ray.get([a.episodes_by_worker.remote() for a in self.replays.values()]):
+        for counts in ray.get([a.episodes_by_worker.remote() for a in self.replays.values()],
+                              timeout=timeout):
             for w, c in counts.items():
                 by_worker[w] = by_worker.get(w, 0) + c
-        partners = ray.get(self.replays[self.br].xp_partners.remote()) if self.br is not None else {}
+        partners = (ray.get(self.replays[self.br].xp_partners.remote(), timeout=timeout)
+                    if self.br is not None else {})
         summary = {"env_steps": self.coord.env_steps, "updates": dict(self.coord.updates),
                    "checkpoint": str(path), "eval": dict(self.metrics.eval),
                    "episodes_by_worker": dict(self.coord.episodes_by_worker),
@@ -708,6 +781,7 @@ class RayRunner(RunnerBase):
             except Exception:  # noqa: BLE001
                 pass
         self.workers, self.learners, self.replays = {}, {}, {}
+        self.release()  # the run directory's lock
         if self._started_ray and ray.is_initialized():
             ray.shutdown()
             self._started_ray = False

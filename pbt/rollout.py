@@ -1,4 +1,4 @@
-"""Rollout worker: a batched Hanabi env played by the population's networks.
+"""Rollout worker: a batched env (`envs.factory.make_vec_env`) played by the networks.
 
 A worker holds N games. Each game slot plays a `Match` (who sits in which
 seat); when a game ends its slot takes the next match of the worker's cycle
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from agents.r2d2 import (
     per_game_epsilons,
     select_actions,
 )
-from envs.hanabi import HanabiConfig, HanabiVecEnv
+from envs.factory import EnvConfig, make_vec_env
 from pbt.config import check
 from pbt.core import Episode, EpisodeSummary, Match, RolloutStats, Snapshot
 
@@ -47,12 +47,29 @@ class RolloutConfig:
     the unit of work the coordinator hands out, and snapshots refresh between calls."""
     torch_threads: int = 1
     """Intra-op threads for acting. 1: workers are parallel across processes, not inside one."""
+    device: Literal["cpu", "cuda", "auto"] = "cpu"
+    """Torch device of the workers' batched networks: 'cpu', 'cuda', or 'auto' (cuda where the
+    worker's process sees a CUDA device, else cpu). Under Ray a worker sees a GPU only when it
+    reserves one (ray.worker_num_gpus > 0; fractions let workers share a GPU). Observations go
+    to the device once per step and actions come back once per step."""
 
     def __post_init__(self) -> None:
         check(self.num_workers >= 1, "num_workers", f"must be >= 1, got {self.num_workers}")
         check(self.games_per_worker >= 1, "games_per_worker", f"must be >= 1, got {self.games_per_worker}")
         check(self.steps_per_call >= 1, "steps_per_call", f"must be >= 1, got {self.steps_per_call}")
         check(self.torch_threads >= 1, "torch_threads", f"must be >= 1, got {self.torch_threads}")
+        check(self.device in ("cpu", "cuda", "auto"), "device",
+              f"must be 'cpu', 'cuda' or 'auto', got {self.device!r}")
+
+
+def acting_device(name: str | torch.device) -> torch.device:
+    """The torch device of a `RolloutConfig.device` value in this process ('auto': cuda when
+    torch sees a CUDA device, else cpu)."""
+    if isinstance(name, torch.device):
+        return name
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
 
 
 class _EpisodeBuffers:
@@ -84,26 +101,36 @@ class _EpisodeBuffers:
 class RolloutWorker:
     """Plays matches with the latest snapshots it was given; see module docstring."""
 
-    def __init__(self, worker_id: int, env_cfg: HanabiConfig, net_cfg: NetworkConfig,
+    def __init__(self, worker_id: int, env_cfg: EnvConfig, net_cfg: NetworkConfig,
                  exploration: ExplorationConfig, policy_ids: Sequence[int], num_games: int,
-                 seed: int, record: bool = True):
+                 seed: int, record: bool = True, device: str | torch.device = "cpu"):
         self.worker_id = worker_id
         self.record = record
-        self.env = HanabiVecEnv(env_cfg, num_games, seed=seed)
+        self.device = acting_device(device)
+        self.env = make_vec_env(env_cfg, num_games, seed=seed)
         self.n = num_games
         self.exploration = exploration
         self.policy_ids = list(policy_ids)
         self.nets = {pid: RecurrentQNet(self.env.obs_dim, self.env.num_actions, self.env.hand_size, net_cfg)
                      for pid in self.policy_ids}
         for net in self.nets.values():
-            net.eval()
+            net.to(self.device).eval()
         self.versions: dict[int, int] = {pid: -1 for pid in self.policy_ids}
-        self.gen = torch.Generator().manual_seed(int(seed))
+        self.gen = torch.Generator(device=self.device).manual_seed(int(seed))
         self.rng = np.random.default_rng(seed)
-        # one epsilon per game, shared by its two seats: [2N]
-        self.slot_eps = torch.from_numpy(np.repeat(per_game_epsilons(num_games, exploration), 2)).float()
+        # one epsilon per game, shared by its two seats: [2N]; checked here once, so the
+        # per-step action selection needs no check (a host-device sync on an accelerator)
+        eps = np.repeat(per_game_epsilons(num_games, exploration), 2)
+        if not ((eps >= 0) & (eps <= 1)).all():
+            raise ValueError(f"RolloutWorker: epsilons must be in [0, 1], got [{eps.min()}, {eps.max()}]")
+        self.slot_eps = torch.from_numpy(eps).float().to(self.device)
         h, c = next(iter(self.nets.values())).initial_state(2 * num_games)
-        self.h, self.c = h, c  # [L, 2N, H]
+        self.h, self.c = h, c  # [L, 2N, H], on the device
+        # slots whose LSTM state restarts at the next step (a new game began): applied inside
+        # `_act`, so on an accelerator the flags ride along with that step's observations
+        self.reset = np.zeros(2 * num_games, bool)
+        self._groups: tuple[np.ndarray, list[tuple[int, int, int]]] | None = None
+        self._host: torch.Tensor | None = None  # pinned staging buffer (accelerators only)
         self.matches: list[Match] = []
         self.cursor = int(worker_id)  # workers start at different points of the cycle
         self.slot_policy = np.full((num_games, 2), -1, np.int64)
@@ -144,8 +171,8 @@ class RolloutWorker:
         self.slot_policy[g] = seats
         self.slot_kind[g] = m.kind
         self.slot_versions[g] = [self.versions[seats[0]], self.versions[seats[1]]]
-        self.h[:, 2 * g: 2 * g + 2] = 0
-        self.c[:, 2 * g: 2 * g + 2] = 0
+        self.reset[2 * g: 2 * g + 2] = True
+        self._groups = None  # the slots' policies changed
 
     def _start(self) -> None:
         if not self.matches:
@@ -160,25 +187,80 @@ class RolloutWorker:
         self.slot_perm[:] = self.out.colour_perm
 
     # ----------------------------------------------------------------- acting
+    def _policy_groups(self) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
+        """The slots sorted by policy (stable: ascending within a policy) and each policy's
+        range in that order, (policy, start, end); recomputed only after slots changed
+        policy. The order travels to the device with each step's inputs (`_to_device`), so a
+        policy's slots are a slice of it there and no index is copied on its own (a sync)."""
+        if self._groups is None:
+            flat = self.slot_policy.reshape(2 * self.n)
+            order = np.argsort(flat, kind="stable").astype(np.int64)
+            pids, starts, counts = np.unique(flat[order], return_index=True, return_counts=True)
+            self._groups = (order, [(int(p), int(a), int(a + c))
+                                    for p, a, c in zip(pids, starts, counts, strict=True)])
+        return self._groups
+
+    def _to_device(self, obs: np.ndarray, legal: np.ndarray, order: np.ndarray
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One step's inputs on the device: obs [2N, D] float, legal [2N, A] bool, reset [2N]
+        bool, slot order [2N] int64 (`_policy_groups`). On an accelerator the four travel in
+        one pinned host buffer and one non-blocking copy (the previous step's `.cpu()` of its
+        actions has waited for the previous copy, so the buffer is free to refill)."""
+        n2, D, A = 2 * self.n, obs.shape[-1], legal.shape[-1]
+        if self.device.type == "cpu":
+            return (torch.from_numpy(obs.reshape(n2, D)).float(), torch.from_numpy(legal.reshape(n2, A)),
+                    torch.from_numpy(self.reset), torch.from_numpy(order))
+        width = D + A + 1
+        head = -(-n2 * width // 8) * 8  # the order's int64 bytes start 8-aligned
+        if self._host is None or self._host.numel() != head + 8 * n2:
+            self._host = torch.empty(head + 8 * n2, dtype=torch.uint8, pin_memory=True)
+        host = self._host.numpy()
+        rows = host[:n2 * width].reshape(n2, width)
+        rows[:, :D] = obs.reshape(n2, D)
+        rows[:, D:D + A] = legal.reshape(n2, A)
+        rows[:, D + A] = self.reset
+        host[head:].view(np.int64)[:] = order
+        dev = self._host.to(self.device, non_blocking=True)
+        slots = dev[:n2 * width].view(n2, width)
+        return (slots[:, :D].float(), slots[:, D:D + A].bool(), slots[:, D + A].bool(),
+                dev[head:].view(torch.int64))
+
     @torch.no_grad()
     def _act(self, obs: np.ndarray, legal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """obs [N, 2, D] uint8, legal [N, 2, A] -> actions [N, 2] int64, logp_mu [N, 2]."""
+        """obs [N, 2, D] uint8, legal [N, 2, A] -> actions [N, 2] int64, logp_mu [N, 2].
+
+        One transfer to the device (observations, legal masks, LSTM resets, the slots' order
+        by policy) and one back (the actions and their log mu, stacked). Every slot must have
+        a legal move; checked here on the host, so `select_actions` runs without its checks
+        (device syncs)."""
         n2 = 2 * self.n
-        obs_t = torch.from_numpy(obs.reshape(n2, -1)).float()
-        legal_t = torch.from_numpy(legal.reshape(n2, -1))
-        actions = np.empty(n2, np.int64)
-        logp = np.empty(n2, np.float32)
-        flat = self.slot_policy.reshape(n2)
-        for pid in np.unique(flat):
-            idx_np = np.flatnonzero(flat == pid)
-            idx = torch.from_numpy(idx_np)
-            q, (h, c) = self.nets[int(pid)].step(obs_t[idx], legal_t[idx], (self.h[:, idx], self.c[:, idx]))
-            self.h[:, idx] = h
-            self.c[:, idx] = c
-            a, lp = select_actions(q, legal_t[idx], self.slot_eps[idx], self.exploration, self.gen)
-            actions[idx_np] = a.numpy()
-            logp[idx_np] = lp.numpy()
-        return actions.reshape(self.n, 2), logp.reshape(self.n, 2)
+        no_move = ~legal.reshape(n2, -1).any(-1)
+        if no_move.any():
+            raise ValueError(f"legal: rows {np.flatnonzero(no_move)[:5].tolist()} have no legal move")
+        order, groups = self._policy_groups()
+        obs_t, legal_t, reset_t, order_t = self._to_device(obs, legal, order)
+        if self.reset.any():
+            fresh = reset_t[None, :, None]
+            self.h, self.c = self.h.masked_fill(fresh, 0.0), self.c.masked_fill(fresh, 0.0)
+            self.reset[:] = False
+        if len(groups) == 1:  # one policy acts in every slot: no gather / scatter
+            pid = groups[0][0]
+            q, (self.h, self.c) = self.nets[pid].step(obs_t, legal_t, (self.h, self.c))
+            a, lp = select_actions(q, legal_t, self.slot_eps, self.exploration, self.gen, check=False)
+            out = torch.stack([a.to(torch.float32), lp])
+        else:
+            out = torch.empty((2, n2), dtype=torch.float32, device=self.device)
+            for pid, start, end in groups:
+                idx = order_t[start:end]  # this policy's slots, ascending
+                q, (h, c) = self.nets[pid].step(obs_t[idx], legal_t[idx], (self.h[:, idx], self.c[:, idx]))
+                self.h[:, idx] = h
+                self.c[:, idx] = c
+                a, lp = select_actions(q, legal_t[idx], self.slot_eps[idx], self.exploration, self.gen,
+                                       check=False)
+                out[0, idx] = a.to(torch.float32)  # move ids are small: exact in float32
+                out[1, idx] = lp
+        host = out.cpu().numpy()  # the step's one transfer back
+        return host[0].astype(np.int64).reshape(self.n, 2), host[1].reshape(self.n, 2)
 
     def run(self, num_steps: int) -> tuple[list[Episode], RolloutStats]:
         """Step all N games `num_steps` times; return the episodes that finished."""
@@ -259,9 +341,7 @@ class RolloutWorker:
             lengths[ended] = step + 1
             running &= ~nxt.done
             # finished slots keep playing new games that are ignored; their LSTM must restart
-            for g in np.flatnonzero(nxt.done):
-                self.h[:, 2 * g: 2 * g + 2] = 0
-                self.c[:, 2 * g: 2 * g + 2] = 0
+            self.reset |= np.repeat(nxt.done, 2)
             self.out = nxt
             if not running.any():
                 self.out = None  # the next run() starts from fresh games

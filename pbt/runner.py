@@ -11,11 +11,18 @@ Run directory layout::
     <logdir>/config.yaml     the full config of the run (every default filled in)
     <logdir>/tb/             TensorBoard events (one tree per run)
     <logdir>/checkpoints/    ckpt-<tag>/ directories and LATEST (see pbt.checkpoint)
+    <logdir>/.lock           flock-ed by the run using the directory (its pid); gone at its end
+
+Checkpoints: every `checkpoint.every_s` while the budget lasts, once at the end (before
+the final evaluation; not again when nothing changed since the last one), and on Ctrl-C
+between two loop iterations (see `StopOnInterrupt`).
 """
 
 from __future__ import annotations
 
 import abc
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -36,14 +43,16 @@ from pbt.checkpoint import (
     CheckpointError,
     CheckpointReader,
     CheckpointWriter,
-    latest_checkpoint,
+    RunDirLock,
     open_checkpoint,
+    resume_checkpoint,
+    resume_hint,
 )
 from pbt.config import to_dict
 from pbt.core import Snapshot, policy_name
 from pbt.evaluation import evaluation_report
 from pbt.metrics import RunMetrics
-from pbt.pool_config import RESUME_MAY_CHANGE, PoolConfig
+from pbt.pool_config import RESUME_MAY_CHANGE, PoolConfig, config_defaults
 from pbt.schedule import Coordinator
 from pbt.snapshots import SnapshotStore
 from pbt.tb_logger import TBLogger
@@ -52,6 +61,52 @@ from replay.checkpoint import load_state, save_state
 
 def _print(message: str) -> None:
     print(message, flush=True)  # progress must show up promptly even when stdout is a file
+
+
+class StopOnInterrupt:
+    """Ctrl-C (SIGINT) while a run loop runs, so that a checkpoint can be written.
+
+    The first Ctrl-C only sets `requested`: the loop stops at the end of its iteration,
+    where the runner is consistent, and writes a checkpoint. A second one before that
+    write stops at once (KeyboardInterrupt, no checkpoint). While `writing`, one more
+    Ctrl-C is answered with a line and the write goes on; the next aborts it (the staged
+    checkpoint is dropped, the previous one is untouched). Outside the main thread (where
+    no signal arrives) it installs nothing.
+    """
+
+    def __init__(self, log: Callable[[str], None]):
+        self.log = log
+        self.requested = False
+        self.writing = False
+        self._warned_writing = False
+        self._previous: Any = None
+        self._installed = False
+
+    def __enter__(self) -> StopOnInterrupt:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous if self._previous is not None
+                          else signal.default_int_handler)
+            self._installed = False
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        if self.writing:
+            if self._warned_writing:
+                raise KeyboardInterrupt
+            self._warned_writing = True
+            self.log("interrupt: a checkpoint is being written; Ctrl-C once more aborts it "
+                     "(the previous checkpoint stays intact)")
+            return
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.log("interrupt: stopping after the current step to write a checkpoint "
+                 "(Ctrl-C again to stop at once, without one)")
 
 
 class RunnerBase(abc.ABC):
@@ -65,17 +120,28 @@ class RunnerBase(abc.ABC):
         self.resume_from = Path(resume) if resume is not None else None
         self.elapsed_before = 0.0  # wall seconds of earlier sessions of this run (resume)
         self.resumes = 0  # sessions before this one (0: a fresh run); seeds the rollout workers
-        # A resume is checked (checkpoint complete, files intact, config compatible) before
-        # anything is written, so a rejected resume leaves the run directory as it was.
-        self._resume_reader: CheckpointReader | None = None
-        if self.resume_from is not None:
-            self._resume_reader = self._open_resume(self.resume_from)
-            self.resumes = int(self._resume_reader.meta.get("resumes", 0)) + 1
-        self.logdir.mkdir(parents=True, exist_ok=True)
-        if self.resume_from is None:
-            self._write_config()  # a resume writes it once restore() has succeeded
-        self.ckpt_root = self.logdir / "checkpoints"
-        self.ckpt_writer = CheckpointWriter(self.ckpt_root, keep=cfg.checkpoint.keep)
+        # One run at a time in a run directory: the lock comes before anything there is read
+        # (another run may be writing checkpoints) or written; a directory that is not there
+        # yet is locked right after it is made. It is held until run() ends (or release()).
+        self._lock: RunDirLock | None = RunDirLock(self.logdir) if self.logdir.is_dir() else None
+        try:
+            # A resume is checked (checkpoint complete, files intact, config compatible) before
+            # anything is written, so a rejected resume leaves the run directory as it was.
+            self._resume_reader: CheckpointReader | None = None
+            self._resume_states: dict[str, Any] = {}
+            if self.resume_from is not None:
+                self._resume_reader = self._open_resume(self.resume_from)
+                self.resumes = int(self._resume_reader.meta.get("resumes", 0)) + 1
+            self.logdir.mkdir(parents=True, exist_ok=True)
+            if self._lock is None:
+                self._lock = RunDirLock(self.logdir)
+            if self.resume_from is None:
+                self._write_config()  # a resume writes it once restore() has succeeded
+            self.ckpt_root = self.logdir / "checkpoints"
+            self.ckpt_writer = CheckpointWriter(self.ckpt_root, keep=cfg.checkpoint.keep, log=self.log)
+        except BaseException:
+            self.release()
+            raise
         self.dims: EnvDims = env_dims(cfg)
         self.policy_ids = cfg.population.policy_ids
         self.br = cfg.population.br
@@ -84,6 +150,9 @@ class RunnerBase(abc.ABC):
         self.metrics = RunMetrics(self.n, self.policy_ids, self.br)
         self.worker_restarts = 0
         self.last_checkpoint: Path | None = None
+        # the counters of the last checkpoint written or restored, and whether it was final
+        self._ckpt_key: tuple | None = None
+        self._ckpt_final = False
         self._t_start = time.monotonic()
         self._steps_at_start = 0
         self._last_progress = self._last_tb = self._last_ckpt = time.monotonic()
@@ -94,11 +163,26 @@ class RunnerBase(abc.ABC):
         (self.logdir / "config.yaml").write_text(yaml.safe_dump(to_dict(self.cfg), sort_keys=False))
 
     def _open_resume(self, where: str | Path) -> CheckpointReader:
-        """The checkpoint `where` names, verified against this run's config (writes nothing)."""
-        path = latest_checkpoint(where)
-        if path is None:
-            raise CheckpointError(f"--resume {where}: no complete checkpoint found there")
-        return open_checkpoint(path, expected_config=to_dict(self.cfg), ignore=RESUME_MAY_CHANGE)
+        """The checkpoint `where` names, verified against this run's config (writes nothing).
+
+        Its newest checkpoint or none: a damaged one (manifest, files, sha256, or a state
+        file torch will not load safely) is refused, naming the intact older one instead.
+        """
+        path = resume_checkpoint(where, hashes=True)
+        reader = open_checkpoint(path, expected_config=to_dict(self.cfg), ignore=RESUME_MAY_CHANGE,
+                                 defaults=config_defaults(), verify_files=False)
+        try:  # every state loads now, so restore() cannot fail half way on a bad file
+            self._resume_states = {name: reader.load_state(name) for name in reader.names
+                                   if reader.manifest["files"][name]["kind"] == "state"}
+        except CheckpointError as err:
+            raise CheckpointError(f"{err}{resume_hint(path)}") from None
+        return reader
+
+    def release(self) -> None:
+        """Let go of the run directory (its lock); run() does it when it ends."""
+        lock, self._lock = getattr(self, "_lock", None), None
+        if lock is not None:
+            lock.release()
 
     # ------------------------------------------------------------------ hooks
     @abc.abstractmethod
@@ -146,9 +230,34 @@ class RunnerBase(abc.ABC):
             }
             path = stage.commit(config=to_dict(self.cfg), meta=meta)
         self.last_checkpoint = path
+        self._ckpt_key, self._ckpt_final = self._state_key(), final
         self._last_ckpt = time.monotonic()
         self.log(f"checkpoint {path} ({time.monotonic() - t0:.1f}s)")
         return path
+
+    def _state_key(self) -> tuple:
+        """What a checkpoint of now would record that can change: the coordinator's counters
+        (env steps, episodes, updates, published versions; every learner update and insert
+        moves one of them)."""
+        c = self.coord
+        return (c.env_steps, c.episodes, tuple(sorted(c.updates.items())),
+                tuple(sorted(c.published.items())))
+
+    def checkpoint_if_changed(self, final: bool = False) -> Path:
+        """A checkpoint, unless the last one written or restored holds this very state (and
+        is final when `final` is asked): then that one, and nothing is written."""
+        if (self.last_checkpoint is not None and self._ckpt_key == self._state_key()
+                and (self._ckpt_final or not final)):
+            self.log(f"checkpoint {self.last_checkpoint} is up to date (nothing changed since)")
+            return self.last_checkpoint
+        return self.checkpoint(final)
+
+    def checkpoint_on_interrupt(self, stop: StopOnInterrupt) -> None:
+        """The loop stopped on Ctrl-C, between iterations: write a checkpoint (a further
+        Ctrl-C is handled by `stop`), then raise KeyboardInterrupt for the caller."""
+        stop.writing = True
+        self.checkpoint_if_changed()
+        raise KeyboardInterrupt
 
     def restore(self, where: str | Path) -> None:
         reader = self._resume_reader
@@ -156,12 +265,17 @@ class RunnerBase(abc.ABC):
             reader = self._open_resume(where)
         self._resume_reader = None  # verified once, used once
         path = reader.path
-        learners = {pid: reader.load_state(f"learner_{pid}") for pid in self.policy_ids}
+        states, self._resume_states = self._resume_states, {}  # loaded by _open_resume
+
+        def state(name: str) -> Any:
+            return states[name] if name in states else reader.load_state(name)
+
+        learners = {pid: state(f"learner_{pid}") for pid in self.policy_ids}
         buffers = None
         if reader.meta.get("replay_saved"):
             buffers = {pid: load_state(reader.file(f"replay_{pid}.npz")) for pid in self.policy_ids}
-        store = reader.load_state("store")
-        self.coord.load_state_dict(reader.load_state("coordinator"))
+        store = state("store")
+        self.coord.load_state_dict(state("coordinator"))
         self.load_components(learners, buffers, store)
         # warm-up restarts from what the buffers hold (nothing when the replay was not saved)
         self.coord.set_stored(self.buffer_counts())
@@ -175,6 +289,7 @@ class RunnerBase(abc.ABC):
         self._next_eval = (self.coord.env_steps // every + 1) * every if every else None
         self.metrics.start_session(self.coord)
         self.last_checkpoint = path
+        self._ckpt_key, self._ckpt_final = self._state_key(), bool(reader.meta.get("final"))
         self._write_config()
         self.log(f"resumed from {path}: env steps {self.coord.env_steps:,}, updates "
                  + ", ".join(f"{policy_name(p, self.n)} {u}" for p, u in self.coord.updates.items()))
@@ -196,7 +311,7 @@ class RunnerBase(abc.ABC):
             self._next_eval += self.cfg.eval.every_env_steps
         return True
 
-    def periodic(self, force: bool = False) -> None:
+    def periodic(self, force: bool = False, checkpoint: bool = True) -> None:
         now = time.monotonic()
         if force or now - self._last_tb >= self.cfg.logging.tb_every_s:
             self.metrics.rates(self.coord, now=now, force=force)
@@ -211,17 +326,20 @@ class RunnerBase(abc.ABC):
                                                 now=now, force=force))
             self._last_progress = now
         every = self.cfg.checkpoint.every_s
-        if every and now - self._last_ckpt >= every:
+        # once the budget is spent, finish() writes the (final) checkpoint of this state
+        if checkpoint and every and now - self._last_ckpt >= every and self.budget_left():
             self.checkpoint()
 
     @abc.abstractmethod
     def log_images(self, step: int, images: dict[str, bytes]) -> None: ...
 
     def evaluate_now(self, snapshots: dict[int, Snapshot]) -> None:
-        """Play the evaluation pairings in this process; scalars to the metrics, figures to TB."""
+        """Play the evaluation pairings in this process, on the workers' device (`rollout.device`);
+        scalars to the metrics, figures to TB."""
         scalars, images = evaluation_report(
-            self.cfg.env, self.cfg.network, {p: s.weights for p, s in snapshots.items()}, self.n,
-            self.br, self.cfg.eval.games, self.cfg.eval.seed, self.cfg.eval.figures)
+            self.cfg.game_config, self.cfg.network, {p: s.weights for p, s in snapshots.items()}, self.n,
+            self.br, self.cfg.eval.games, self.cfg.eval.seed, self.cfg.eval.figures,
+            device=self.cfg.rollout.device)
         self.on_eval(scalars, images)
 
     def on_eval(self, scalars: dict[str, float], images: dict[str, bytes]) -> None:
@@ -260,7 +378,11 @@ class SerialRunner(RunnerBase):
         # a resumed session's workers play new decks and exploration noise (seeded by session)
         self.workers = [make_worker(cfg, w, session=self.resumes) for w in range(cfg.rollout.num_workers)]
         if self.resume_from is not None:
-            self.restore(self.resume_from)
+            try:
+                self.restore(self.resume_from)
+            except BaseException:
+                self.release()
+                raise
         self.tb = TBLogger(self.logdir / "tb")
         for pid in self.policy_ids:
             self.coord.record_publish(pid, self.store.versions()[pid])
@@ -310,42 +432,54 @@ class SerialRunner(RunnerBase):
             self.coord.record_publish(pid, self.store.put(learner.snapshot()))
 
     def run(self) -> dict[str, Any]:
-        self.banner()
-        while self.budget_left():
-            for w in self.workers:
-                w.set_snapshots(self.store.newer_than(w.versions))
-                episodes, stats = w.run(self.cfg.rollout.steps_per_call)
-                by_policy: dict[int, list] = {}
-                for ep in episodes:
-                    for pid in set(ep.policy_ids):
-                        by_policy.setdefault(pid, []).append(ep)
-                for pid, eps in by_policy.items():
-                    self.buffers[pid].add(eps)
-                self.coord.record_rollout(stats)
-                self.metrics.on_rollout(stats)
-            # learners: round robin while the flow control allows; without a samples-per-insert
-            # bound, one update each per rollout round keeps the serial loop finite
-            for _ in range(10_000):
-                ready = [pid for pid in self.policy_ids
-                         if self.coord.may_update(pid) and self.buffers[pid].can_sample()]
-                for pid in ready:
-                    self._update(pid)
-                if not ready or self.cfg.flow.max_samples_per_insert <= 0:
-                    break
-            for pid in self.policy_ids:
-                self.metrics.on_replay(pid, self.buffers[pid].counts())
-            if self.eval_due():
-                self.evaluate_now(self.store.get())
-            self.periodic()
-        return self.finish()
+        try:
+            self.banner()
+            with StopOnInterrupt(self.log) as stop:
+                while self.budget_left() and not stop.requested:
+                    self._iteration()
+                if stop.requested:
+                    self.checkpoint_on_interrupt(stop)
+            return self.finish()
+        finally:
+            self.tb.close()
+            self.release()
+
+    def _iteration(self) -> None:
+        """One round: every worker plays, the learners update, evaluation, periodic work."""
+        for w in self.workers:
+            w.set_snapshots(self.store.newer_than(w.versions))
+            episodes, stats = w.run(self.cfg.rollout.steps_per_call)
+            by_policy: dict[int, list] = {}
+            for ep in episodes:
+                for pid in set(ep.policy_ids):
+                    by_policy.setdefault(pid, []).append(ep)
+            for pid, eps in by_policy.items():
+                self.buffers[pid].add(eps)
+            self.coord.record_rollout(stats)
+            self.metrics.on_rollout(stats)
+        # learners: round robin while the flow control allows; without a samples-per-insert
+        # bound, one update each per rollout round keeps the serial loop finite
+        for _ in range(10_000):
+            ready = [pid for pid in self.policy_ids
+                     if self.coord.may_update(pid) and self.buffers[pid].can_sample()]
+            for pid in ready:
+                self._update(pid)
+            if not ready or self.cfg.flow.max_samples_per_insert <= 0:
+                break
+        for pid in self.policy_ids:
+            self.metrics.on_replay(pid, self.buffers[pid].counts())
+        if self.eval_due():
+            self.evaluate_now(self.store.get())
+        self.periodic()
 
     def finish(self) -> dict[str, Any]:
         for pid, learner in self.learners.items():
             self.coord.record_publish(pid, self.store.put(learner.snapshot()))
+        # the final checkpoint first (once; not again if nothing changed since the last one),
+        # so a failing evaluation loses nothing
+        path = self.checkpoint_if_changed(final=True)
         self.evaluate_now(self.store.get())
-        self.periodic(force=True)
-        path = self.checkpoint(final=True)
-        self.tb.close()
+        self.periodic(force=True, checkpoint=False)
         summary = {"env_steps": self.coord.env_steps, "updates": dict(self.coord.updates),
                    "checkpoint": str(path), "eval": dict(self.metrics.eval),
                    "episodes_by_worker": dict(self.coord.episodes_by_worker)}

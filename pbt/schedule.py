@@ -15,7 +15,8 @@ as *targets* instead of a lock step:
   member snapshots more than `br_max_staleness` updates old.
 
 The coordinator observes (rollout stats, update counters) and decides; it
-never reaches into learners or buffers (a narrow message set, STYLE 10).
+never reaches into learners or buffers, so the same decisions drive both
+runtimes and are tested without either (docs/design.md §9).
 """
 
 from __future__ import annotations

@@ -1,18 +1,18 @@
 r"""TrajeDi: the discounted trajectory Jensen-Shannon divergence and its gradient estimators.
 
 Everything is batched and in log space: a Hanabi game has 60-90 action steps, and pi(tau)
-underflows float32 long before the end of one. Notation (DESIGN.md sections 1-3): n members
+underflows float32 long before the end of one. Notation (docs/design.md §1): n members
 pi_1..pi_n; a trajectory tau has T(tau) valid steps; ``logp[j, ..., t] = log pi_j(a_t | tau_t)``
 is the log-probability member j gives to the action actually taken at step t.
 
-Local action kernel (eq. 4, the exponent is gamma^|t - t'|, with 0^0 = 1)::
+Local action kernel (eq. 4 with the exponent gamma^|t - t'|, 0^0 = 1; docs/design.md §2)::
 
     log delta_j,t = sum_{t' valid} gamma^|t - t'| * log pi_j(a_t' | tau_t')
     log delta_hat_t = logsumexp_j(log delta_j,t) - log n          (delta_hat = mean_j delta_j)
 
 gamma = 1 gives log pi_j(tau) at every t; gamma = 0 gives log pi_j(a_t | tau_t).
 
-TrajeDi (eq. 5, 1/T read as 1/T(tau))::
+TrajeDi (eq. 5, 1/T read as 1/T(tau); docs/design.md §3)::
 
     JSD_gamma = (1/n) sum_i E_{tau ~ pi_i} [ (1/T) sum_t (log delta_i,t - log delta_hat_t) ]
 
@@ -22,27 +22,24 @@ The tangent lower bound JSD~_gamma replaces -log(n delta_hat_t) by 1 - n delta_h
 Gradient estimators for member i, from trajectories sampled by pi_i only (sg = stop-gradient,
 pi_hat(tau) = mean_j pi_j(tau), every ratio formed as exp of a log-space sum):
 
-* ``"tangent"`` (eq. 6, DESIGN 2), surrogate per trajectory::
+* ``"tangent"`` (eq. 6, docs/design.md §4), surrogate per trajectory::
 
       L = (1/T) sum_t [ sg(pi_hat/pi_i * delta_i,t) * log delta_i,t
                         + sg(delta_hat_t - (1/n) log delta_i,t) * log pi_i(tau) ]
 
-  grad L = -(eq. 6). Eq. 6 drops (1/n) E_{pi_i}[(1/T) sum_t grad log delta_i,t]; that term is
-  exactly zero when T is the same for every trajectory (and at gamma = 1 for any T, where it is
-  (1/n) E[grad log pi_i(tau)]), so on fixed-T trees the exactly weighted surrogate gradient
-  equals -grad JSD~_gamma. With variable T(tau) and gamma < 1 the 1/T(tau) couples to the score
-  function and the dropped term is NOT zero; ``include_score_term=True`` keeps it.
+  grad L = -(eq. 6). Eq. 6 drops a term that vanishes for fixed T or gamma = 1 but not, in
+  general, when T(tau) varies; ``include_score_term=True`` keeps it (docs/design.md §5).
 
-* ``"exact"`` (DESIGN 2b), an unbiased estimator of grad JSD_gamma itself; nothing is dropped,
-  so it is exact for variable lengths too::
+* ``"exact"`` (docs/design.md §6), an unbiased estimator of grad JSD_gamma itself; nothing is
+  dropped, so it is exact for variable lengths too::
 
       L = -(1/n)(1/T) sum_t [ sg(log delta_i,t - log delta_hat_t) * log pi_i(tau)
                               + sg(1 - (pi_hat/pi_i)(delta_i,t / delta_hat_t)) * log delta_i,t ]
 
   At gamma = 1 the second coefficient is exactly 0 (REINFORCE with reward (1/n) log(pi_i/pi_hat)).
 
-Off-policy use (DESIGN 3): with trajectories from a behaviour policy mu, each term is weighted by
-rho = pi_i(tau)/mu(tau) (``is_level="trajectory"``, unbiased) or by the local
+Off-policy use (docs/design.md §7): with trajectories from a behaviour policy mu, each term is
+weighted by rho = pi_i(tau)/mu(tau) (``is_level="trajectory"``, unbiased) or by the local
 rho_t = exp(sum_t' gamma^|t-t'| (log pi_i,t' - log mu_t')) on term t (``"local"``, lower variance,
 biased unless mu = pi_i), optionally truncated rho -> min(rho, c) (biased, finite variance).
 
@@ -166,6 +163,13 @@ def action_kernel_matrix(T: int, gamma: float, *, dtype: torch.dtype = torch.flo
     return _kernel_matrix_cpu64(int(T), g).to(device=device, dtype=dtype, copy=True)
 
 
+@functools.lru_cache(maxsize=256)
+def _kernel_matrix_on(T: int, gamma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """`action_kernel_matrix` kept per (T, gamma, dtype, device), read-only: on an accelerator
+    a fresh copy would be a blocking host-to-device transfer (a sync) on every call."""
+    return _kernel_matrix_cpu64(T, gamma).to(device=device, dtype=dtype, copy=True)
+
+
 def _masked_logp(logp: Tensor, mask: Tensor) -> Tensor:
     """Zero at masked steps (whatever was there, NaN included), floored elsewhere."""
     x = torch.where(mask, logp, torch.zeros((), dtype=logp.dtype, device=logp.device))
@@ -179,7 +183,7 @@ def _kernel_of_masked(x: Tensor, mask: Tensor, gamma: float) -> Tensor:
     elif gamma == 1.0:
         ld = x.sum(-1, keepdim=True).expand(x.shape)  # same op as log pi(tau): bitwise equal
     else:
-        ld = x @ action_kernel_matrix(x.shape[-1], gamma, dtype=x.dtype, device=x.device)
+        ld = x @ _kernel_matrix_on(x.shape[-1], gamma, x.dtype, x.device)
     return torch.where(mask, ld, torch.zeros((), dtype=x.dtype, device=x.device))
 
 
@@ -374,7 +378,7 @@ def jsd_gamma_mc(logp: Tensor, mask: Tensor, gamma: float, weight: Tensor | None
 
 def _check_surrogate_args(logp, member, mask, estimator, log_mu, is_level, is_clip,
                           sample_weight, include_score_term,
-                          max_log_ratio) -> tuple[int, int, int, int]:
+                          max_log_ratio, check_weights=True) -> tuple[int, int, int, int]:
     _check_ndim(logp, "logp", 3, "[n, B, T]")
     n, B, T = logp.shape
     _check_population(n)
@@ -406,6 +410,8 @@ def _check_surrogate_args(logp, member, mask, estimator, log_mu, is_level, is_cl
                          "estimator drops nothing)")
     if sample_weight is not None:
         _check_tensor(sample_weight, "sample_weight", (B,), what=" [B] (B from logp)")
+        if not check_weights:  # the caller checked the values on the host (no device syncs)
+            return n, B, T, member
         if bool((sample_weight < 0).any()) or not bool(torch.isfinite(sample_weight).all()):
             raise ValueError("sample_weight must be finite and non-negative")
         if not bool(sample_weight.sum() > 0):
@@ -471,6 +477,7 @@ def trajedi_surrogate(logp: Tensor, member: int, mask: Tensor, gamma: float, *,
                       sample_weight: Tensor | None = None,
                       include_score_term: bool = False,
                       max_log_ratio: float = MAX_LOG_RATIO,
+                      check_weights: bool = True,
                       ) -> tuple[Tensor, dict[str, Tensor]]:
     """Surrogate loss whose gradient w.r.t. member i's parameters is minus a JSD-ascent direction.
 
@@ -483,7 +490,8 @@ def trajedi_surrogate(logp: Tensor, member: int, mask: Tensor, gamma: float, *,
         mask: [B, T] bool, True where step t of trajectory b exists.
         gamma: action discount in [0, 1].
         estimator: ``"tangent"``: grad(loss) = -(eq. 6), the paper's estimator of grad JSD~_gamma
-            (DESIGN 2). ``"exact"``: grad(loss) = -(DESIGN 2b), unbiased for grad JSD_gamma.
+            (docs/design.md §4). ``"exact"``: grad(loss) = -(docs/design.md §6), unbiased for
+            grad JSD_gamma.
         log_mu: [B, T] log mu(a_t | tau_t) of the behaviour policy; None = on-policy (rho = 1).
         is_level: ``"trajectory"``: rho_b = pi_i(tau_b)/mu(tau_b) weights all of trajectory b's
             terms (unbiased). ``"local"``: rho_b,t = exp(sum_t' gamma^|t-t'| (logp_i,t' -
@@ -494,19 +502,23 @@ def trajedi_surrogate(logp: Tensor, member: int, mask: Tensor, gamma: float, *,
         sample_weight: [B] non-negative, e.g. priority-replay corrections, or the exact
             probabilities P(tau_b | pi_i) when all trajectories of a tree are enumerated.
             loss = sum_b w_b rho_b L_b / sum_b w_b (w = 1 by default). Treated as a constant.
-        include_score_term: tangent only. Also keep eq. 6's dropped term
-            (1/n) E[(1/T) sum_t grad log delta_i,t], zero in expectation for fixed T but not for
-            variable T(tau); with it the tangent estimator is unbiased for grad JSD~_gamma.
+        include_score_term: tangent only. Also keep the term eq. 6 drops, which makes the
+            tangent estimator unbiased for grad JSD~_gamma on variable-length games
+            (docs/design.md §5).
         max_log_ratio: clamp on the log of every exponentiated ratio/weight (overflow guard; see
             the module docstring).
+        check_weights: check that ``sample_weight`` is finite, non-negative and of positive
+            sum. Reading those values back is a host-device sync on an accelerator; a caller
+            that checked the same on the host before moving the weights there passes False
+            (the R2D2 learner). Shapes and dtypes are always checked.
 
     Returns:
         (loss, extras). With exact weighting (all trajectories, sample_weight = P(tau | pi_i),
         on-policy) on a tree where every trajectory has the same T, -grad(loss) for ``"tangent"``
         equals the autograd gradient of `jsd_gamma_tangent_exact` exactly; for ``"exact"`` it
         equals the gradient of `jsd_gamma_exact` on any tree. Where T(tau) varies (and
-        gamma < 1), the 1/T(tau) couples to the score function and eq. 6's dropped term is not
-        zero, so ``"tangent"`` then differs unless ``include_score_term=True``.
+        gamma < 1), ``"tangent"`` differs from it unless ``include_score_term=True``
+        (docs/design.md §5).
         extras (detached scalars, logp's dtype):
         ``"jsd"``: this member's (weighted) estimate of E_{pi_i}[(1/T) sum_t (log delta_i,t -
         log delta_hat_t)]; the population JSD_gamma is the mean of these over members.
@@ -523,7 +535,8 @@ def trajedi_surrogate(logp: Tensor, member: int, mask: Tensor, gamma: float, *,
     """
     g = _check_gamma(gamma)
     n, B, T, i = _check_surrogate_args(logp, member, mask, estimator, log_mu, is_level, is_clip,
-                                       sample_weight, include_score_term, max_log_ratio)
+                                       sample_weight, include_score_term, max_log_ratio,
+                                       check_weights)
     cap = float(max_log_ratio)
     f64 = torch.float64
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import errno
 import json
 import os
 import random
@@ -237,7 +238,9 @@ def test_failure_inside_commit_before_rename_keeps_previous_latest(tmp_path, mon
         return real_rename(src, dst)
 
     monkeypatch.setattr(ckpt_mod.os, "rename", failing_rename)
-    with pytest.raises(OSError, match="simulated"):
+    with pytest.raises(CheckpointError, match=r"checkpoint write failed at .*ckpt-b \(rename into "
+                                              r"place\): disk full \(simulated\); the previous "
+                                              r"checkpoint .*ckpt-a is intact"):
         write(tmp_path, "b", {"s": {"v": 2}})
     assert (tmp_path / "LATEST").read_text().strip() == "ckpt-a"
     assert latest_checkpoint(tmp_path) == first
@@ -254,7 +257,7 @@ def test_failure_replacing_same_tag_restores_the_old_one(tmp_path, monkeypatch):
         return real_rename(src, dst)
 
     monkeypatch.setattr(ckpt_mod.os, "rename", failing_rename)
-    with pytest.raises(OSError):
+    with pytest.raises(CheckpointError, match="simulated"):
         write(tmp_path, "a", {"s": {"v": 2}})
     assert open_checkpoint(tmp_path).load_state("s") == {"v": 1}
 
@@ -491,3 +494,237 @@ def test_config_dataclass_with_tuples_matches_its_stored_copy(tmp_path):
     assert open_checkpoint(ckpt, expected_config=_Cfg()).config == {"learner": {"lr": 0.001, "sizes": [64, 64]}}
     with pytest.raises(CheckpointError, match=r"learner.sizes: \[64, 64\] \(checkpoint\) vs \[64, 32\] \(now\)"):
         open_checkpoint(ckpt, expected_config=_Cfg(_Learner(sizes=(64, 32))))
+
+
+# --------------------------------------------------------------------------- manifest paths
+
+
+def _point_entry_at(ckpt: Path, name: str, rel: str, target: Path) -> None:
+    """Make entry `name` name `rel`, with the size and sha256 of `target` (a tamperer's edit)."""
+    manifest = json.loads((ckpt / "manifest.json").read_text())
+    manifest["files"][name].update(path=rel, size=target.stat().st_size, sha256=ckpt_mod._sha256(target))
+    (ckpt / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("how", ["absolute", "dotdot", "symlink"])
+def test_manifest_entry_outside_the_checkpoint_is_refused(tmp_path, how):
+    other = write(tmp_path / "other_run", "a", {"learner0": {"w": torch.ones(3)}})
+    foreign = other / "learner0.pt"
+    ckpt = write(tmp_path / "run", "a", {"learner0": {"w": torch.zeros(3)}})
+    if how == "absolute":
+        _point_entry_at(ckpt, "learner0", str(foreign), foreign)
+    elif how == "dotdot":
+        _point_entry_at(ckpt, "learner0", os.path.relpath(foreign, ckpt), foreign)
+    else:
+        (ckpt / "learner0.pt").unlink()
+        (ckpt / "learner0.pt").symlink_to(foreign)
+        _point_entry_at(ckpt, "learner0", "learner0.pt", foreign)
+    with pytest.raises(CheckpointError, match="learner0") as err:
+        open_checkpoint(ckpt).load_state("learner0")
+    msg = str(err.value)
+    assert "outside the checkpoint directory" in msg or "not a plain relative path" in msg
+    assert ckpt_mod.checkpoint_problem(ckpt) is not None
+    # a run directory whose only checkpoint is such a one has nothing to resume
+    with pytest.raises(CheckpointError, match="learner0"):
+        ckpt_mod.resume_checkpoint(tmp_path / "run")
+
+
+def test_symlink_inside_the_checkpoint_is_fine(tmp_path):
+    ckpt = write(tmp_path, "a", {"s": {"v": 1}})
+    (ckpt / "real.pt").write_bytes((ckpt / "s.pt").read_bytes())
+    (ckpt / "s.pt").unlink()
+    (ckpt / "s.pt").symlink_to("real.pt")
+    assert open_checkpoint(ckpt).load_state("s") == {"v": 1}
+
+
+# --------------------------------------------------------------------------- failed writes
+
+
+def _failing_save(exc):
+    def save(obj, path, *a, **k):
+        Path(path).write_bytes(b"partial")  # what a full disk leaves half written
+        raise exc
+    return save
+
+
+@pytest.mark.parametrize("exc, reason", [
+    (OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)), "No space left on device"),
+    (RuntimeError("[enforce fail at inline_container.cc:778] . PytorchStreamWriter failed "
+                  "writing file data/0: file write failed\nframes..."),
+     "PytorchStreamWriter failed writing file data/0: file write failed"),
+])
+def test_full_disk_is_one_line_and_keeps_the_previous_checkpoint(tmp_path, monkeypatch, exc, reason):
+    first = write(tmp_path, "a", {"s": {"v": 1}})
+    monkeypatch.setattr(ckpt_mod.torch, "save", _failing_save(exc))
+    with pytest.raises(CheckpointError) as err:
+        write(tmp_path, "b", {"s": {"v": 2}})
+    assert str(err.value) == (f"checkpoint write failed at {tmp_path / 'ckpt-b'} (s.pt): {reason}; "
+                              f"the previous checkpoint {first} is intact")
+    assert err.value.__cause__ is None and err.value.__suppress_context__
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "ckpt-a"]  # staging gone
+    monkeypatch.undo()
+    assert open_checkpoint(tmp_path).load_state("s") == {"v": 1}
+
+
+def test_torch_writer_error_on_a_full_disk_says_so(tmp_path, monkeypatch):
+    monkeypatch.setattr(ckpt_mod.torch, "save", _failing_save(RuntimeError("file write failed")))
+    monkeypatch.setattr(ckpt_mod.shutil, "disk_usage", lambda p: shutil_usage(0))
+    with pytest.raises(CheckpointError, match=r"\(s.pt\): No space left on device \(file write "
+                                              r"failed\); no earlier checkpoint exists$"):
+        write(tmp_path, "a")
+    assert list(tmp_path.iterdir()) == []
+
+
+def shutil_usage(free):
+    import shutil
+    return shutil._ntuple_diskusage(100, 100 - free, free)  # type: ignore[attr-defined]
+
+
+def test_full_disk_in_a_component_file_or_the_manifest(tmp_path, monkeypatch):
+    first = write(tmp_path, "a")
+    writer = CheckpointWriter(tmp_path)
+
+    def no_space(path):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    with pytest.raises(CheckpointError, match=r"\(replay.npz\): No space left on device; the "
+                                              r"previous checkpoint .*ckpt-a is intact"):
+        with writer.begin("b") as stage:
+            stage.save_file("replay.npz", no_space)
+    real_fsync = os.fsync
+    with writer.begin("c") as stage:
+        stage.save_state("s", {"v": 3})
+        calls = []
+
+        def failing_fsync(fd):
+            calls.append(fd)
+            if len(calls) > 1:  # the files' fsync passes, the manifest's fails
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real_fsync(fd)
+
+        monkeypatch.setattr(ckpt_mod.os, "fsync", failing_fsync)
+        with pytest.raises(CheckpointError, match=r"ckpt-c \(manifest.json\): No space left"):
+            stage.commit(CONFIG, {})
+    monkeypatch.undo()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["LATEST", "ckpt-a"]
+    assert latest_checkpoint(tmp_path) == first
+
+
+# --------------------------------------------------------------------------- pruning, resume
+
+
+def test_pruning_never_deletes_a_damaged_checkpoint(tmp_path):
+    lines: list[str] = []
+    write(tmp_path, "step1")
+    second = write(tmp_path, "step2")
+    (second / "manifest.json").unlink()  # the newest, damaged
+    writer = CheckpointWriter(tmp_path, keep=1, log=lines.append)
+    for tag in ("step2", "step3"):  # the damaged one's own tag again, then a newer one
+        with writer.begin(tag) as stage:
+            stage.save_state("s", {"v": tag})
+            stage.commit(CONFIG, {})
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["LATEST", "ckpt-step2", "ckpt-step3"], names  # step1 and step2+3 pruned
+    assert len(lines) == 1 and lines[0].startswith(f"warning: checkpoint {second}: manifest.json is "
+                                                   "missing") and "left in place" in lines[0]
+
+
+def test_pruning_waits_for_a_new_checkpoint_that_verifies(tmp_path, monkeypatch):
+    lines: list[str] = []
+    first = write(tmp_path, "a")
+    writer = CheckpointWriter(tmp_path, keep=1, log=lines.append)
+    real = ckpt_mod.checkpoint_problem
+    monkeypatch.setattr(ckpt_mod, "checkpoint_problem",
+                        lambda c, hashes=True: "checkpoint x: lost" if c.name == "ckpt-b" else real(c, hashes))
+    with writer.begin("b") as stage:
+        stage.save_state("s", {})
+        stage.commit(CONFIG, {})
+    assert first.is_dir() and "no older checkpoint was deleted" in lines[0]
+
+
+@pytest.mark.parametrize("damage", [
+    lambda c: (c / "manifest.json").unlink(),
+    lambda c: (c / "manifest.json").write_text("{garbled"),
+    lambda c: (c / "s.pt").unlink(),
+    lambda c: (c / "s.pt").write_bytes(b"x"),
+])
+def test_resume_refuses_a_damaged_newest_checkpoint(tmp_path, damage):
+    root = tmp_path / "run" / "checkpoints"
+    write(root, "step1", {"s": {"v": 1}})
+    older = write(root, "step2", {"s": {"v": 2}})
+    newest = write(root, "step3", {"s": {"v": 3}})
+    damage(newest)
+    for where in (tmp_path / "run", root):
+        with pytest.raises(CheckpointError) as err:
+            ckpt_mod.resume_checkpoint(where)
+        msg = str(err.value)
+        assert msg.startswith(f"checkpoint {newest}") and "\n" not in msg
+        assert msg.endswith(f"the newest intact older checkpoint is {older}: resume from it "
+                            f"with --resume {older}")
+    assert ckpt_mod.resume_checkpoint(older) == older  # named explicitly, it is used
+    # LATEST gone too: the name order still finds the damaged one the newest
+    (root / "LATEST").unlink()
+    with pytest.raises(CheckpointError, match=f"checkpoint {newest}"):
+        ckpt_mod.resume_checkpoint(root)
+
+
+def test_resume_refuses_a_sha_mismatch_only_with_hashes(tmp_path):
+    older = write(tmp_path, "step1")
+    newest = write(tmp_path, "step2", {"s": {"x": 2}})
+    data = bytearray((newest / "s.pt").read_bytes())
+    data[-30] ^= 1
+    (newest / "s.pt").write_bytes(bytes(data))
+    assert ckpt_mod.resume_checkpoint(tmp_path) == newest  # sizes match: the cheap look passes
+    with pytest.raises(CheckpointError, match=rf"sha256 .*older checkpoint is {older}"):
+        ckpt_mod.resume_checkpoint(tmp_path, hashes=True)
+
+
+def test_resume_refuses_a_deleted_newest_and_says_when_nothing_older_is_intact(tmp_path):
+    only = write(tmp_path, "step1")
+    (only / "s.pt").unlink()
+    with pytest.raises(CheckpointError, match="there is no intact older checkpoint to resume from$"):
+        ckpt_mod.resume_checkpoint(tmp_path)
+    older = write(tmp_path, "step2")
+    newest = write(tmp_path, "step3")
+    ckpt_mod.shutil.rmtree(newest)  # LATEST still names it
+    with pytest.raises(CheckpointError, match=rf"{newest}, the newest one .* is missing; the newest "
+                                              rf"intact older checkpoint is {older}"):
+        ckpt_mod.resume_checkpoint(tmp_path)
+
+
+# --------------------------------------------------------------------------- run directory lock
+
+
+def test_run_dir_lock_is_exclusive_even_within_one_process(tmp_path):
+    lock = ckpt_mod.RunDirLock(tmp_path)
+    assert (tmp_path / ".lock").read_text() == f"{os.getpid()}\n"
+    assert ckpt_mod.run_dir_holder(tmp_path) == str(os.getpid())
+    with pytest.raises(ckpt_mod.RunDirInUse, match=rf"^run directory {tmp_path} is in use by another "
+                                                   rf"run \(pid {os.getpid()}\)$"):
+        ckpt_mod.RunDirLock(tmp_path)  # a second open file description: flock conflicts
+    lock.release()
+    assert not (tmp_path / ".lock").exists() and ckpt_mod.run_dir_holder(tmp_path) is None
+    with ckpt_mod.RunDirLock(tmp_path):
+        pass
+    ckpt_mod.RunDirLock(tmp_path).release()
+    # a lock nobody references any more is released when collected
+    ckpt_mod.RunDirLock(tmp_path)
+    ckpt_mod.RunDirLock(tmp_path).release()
+
+
+def test_run_dir_lock_between_processes(tmp_path):
+    script = ("import sys, time; from pbt.checkpoint import RunDirLock; "
+              "lock = RunDirLock(sys.argv[1]); print('locked', flush=True); time.sleep(60)")
+    proc = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.PIPE,
+                            text=True, cwd=Path(__file__).parents[1])
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        with pytest.raises(ckpt_mod.RunDirInUse, match=rf"\(pid {proc.pid}\)"):
+            ckpt_mod.RunDirLock(tmp_path)
+        assert ckpt_mod.run_dir_holder(tmp_path) == str(proc.pid)
+    finally:
+        proc.kill()
+        proc.wait()
+    # the dead holder's lock went with it (its file stays, holding a stale pid)
+    assert ckpt_mod.run_dir_holder(tmp_path) is None
+    ckpt_mod.RunDirLock(tmp_path).release()

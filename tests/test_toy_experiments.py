@@ -29,7 +29,7 @@ def _sets(items):
 def test_toy_trees_cli_end_to_end(tmp_path, capsys):
     toy_trees.main(["--out", str(tmp_path)] + _sets(TINY_TREES) + ["--seed", "3"])
     res = json.loads((tmp_path / "results.json").read_text())
-    assert res["config"]["seed"] == 3 and res["estimator"] == "tangent"
+    assert res["config"]["seed"] == 3 and res["estimator"] == "exact"
     assert set(res["by_estimator"]) == {"tangent", "exact"}
     for block in (res, res["by_estimator"]["tangent"], res["by_estimator"]["exact"]):
         for tree in ("complete", "incomplete"):

@@ -1,0 +1,427 @@
+"""Checks of a run against this machine, made before any work starts.
+
+A config can be valid and still impossible here: a CUDA device on a machine
+without one, sizes whose buffers do not fit in memory (``rollout.games_per_worker:
+100000000`` would allocate until the process is killed), a log or output directory
+that cannot be written. Each of these would otherwise surface minutes or hours
+into a run, or as a crash with a traceback. The CLIs call these functions after
+the config is loaded and before anything is built:
+
+- `check_devices`: ``learner.device`` and ``rollout.device`` exist where the learners and
+  the rollout workers will run;
+- `check_memory`: `estimate_memory`'s footprint fits in `available_memory`;
+- `check_writable_dir`: a directory can be created and written (leaves nothing behind).
+
+They are separate from the config dataclasses' ``__post_init__`` on purpose: a config
+made for a GPU cluster node must still load and validate on a laptop (tests do that);
+only running it here is refused.
+
+The memory estimate. It counts the allocations that grow with config values, each
+charged to the key that scales it, with every episode taken at the longest game the
+variant allows (`max_game_length`), so it is an upper bound for those parts:
+
+- ``replay.capacity``: every replay buffer full (a policy owns an SP buffer, and an XP
+  buffer when a BR is trained), each episode stored as `replay.prioritized` stores it:
+  observations bit-packed (`stored_step_bytes` per step) plus ~1.5 kB of records;
+- ``rollout.games_per_worker``: a worker's batched env (HLE game objects, ~24 kB a game
+  plus its arrays), its per-game episode buffers (unpacked observations, grown by
+  doubling from 96 steps) and the acting pass over 2N seats;
+- ``rollout.steps_per_call``: the episodes one rollout call finishes, held until
+  they are pushed into the replay;
+- ``learner.batch_size`` / ``xp_batch_size``: a collated batch and, for a CPU learner,
+  its activations (forward + backward of the online network, the target network's pass,
+  and one pass of every other member's network for TrajeDi; on a GPU they are device
+  memory, which is not checked);
+- ``network``: every copy of the weights (a learner holds network, target, gradients
+  and two Adam moments, plus the other members' snapshots; workers and the snapshot
+  store hold every policy's);
+- ``eval.games``: the results of one evaluation (every game's moves, all pairings);
+- ``rollout.num_workers`` and the number of policies: a process at rest (Python, torch,
+  numpy, Ray imported) is ~256 MiB.
+
+Where the estimate is compared (`check_memory`): with ``runtime: serial`` every part
+lives in this process; with local Ray (no address) every actor runs on this machine,
+so the sum over all processes must fit too (Ray's own daemons are not counted); on
+a Ray cluster each process must fit on one node, and this machine's memory stands
+in for a node's (good enough for clusters of alike nodes: the largest process is
+typically a replay actor). The check refuses only when the estimate exceeds what is
+available; it does not promise the run will fit when it passes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from envs.hanabi import _rank_counts
+from pbt.config import ConfigError
+from pbt.pool_config import PoolConfig
+
+
+class InputError(ValueError):
+    """A command-line input that is not a config key is unusable (e.g. an unwritable
+    directory); the message is one line naming the flag and the path."""
+
+
+# --------------------------------------------------------------------------
+# Writable directories.
+
+
+def check_writable_dir(path: str | Path, flag: str) -> None:
+    """Make sure `path` is, or can be made, a directory this process can write into.
+
+    Creates the missing directories, creates and deletes a temporary file in `path`, then
+    removes the directories it created: nothing is left behind. InputError (one line,
+    naming `flag` and `path`) when `path` is an existing non-directory, or when anything
+    fails (permissions, a read-only filesystem, a file where a parent should be).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{flag} {path}: exists and is not a directory")
+    missing = []
+    p = path
+    while not (p.exists() or p.is_symlink()) and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    created: list[Path] = []
+    try:
+        for d in reversed(missing):
+            d.mkdir()
+            created.append(d)
+        fd, tmp = tempfile.mkstemp(prefix=".write-probe-", dir=path)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as err:
+        raise InputError(f"{flag} {path}: cannot write there: {err.strerror or err}") from None
+    finally:
+        for d in reversed(created):
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+
+
+# --------------------------------------------------------------------------
+# Devices.
+
+
+def is_local_ray(cfg: PoolConfig, address: str | None) -> bool:
+    """The Ray runtime would start (or use) a Ray instance on this machine only."""
+    addr = address if address is not None else cfg.ray.address
+    return addr is None or addr == "local"
+
+
+def check_devices(cfg: PoolConfig, address: str | None = None) -> None:
+    """``learner.device`` and ``rollout.device`` must exist where the learners and the rollout
+    workers run: in this process (serial) or on this machine (local Ray). On a cluster their
+    nodes are not known here (a GPU that is missing shows up as an actor Ray cannot place).
+    ConfigError naming the key."""
+    _check_learner_device(cfg, address)
+    _check_rollout_device(cfg, address)
+
+
+def _check_rollout_device(cfg: PoolConfig, address: str | None) -> None:
+    """``rollout.device: cuda`` needs CUDA here (serial, local Ray), and under Ray a GPU
+    reservation: Ray hides the GPUs from an actor that reserves none ('auto' then acts on
+    the CPU)."""
+    if cfg.rollout.device != "cuda":
+        return
+    here = cfg.runtime == "serial" or is_local_ray(cfg, address)
+    if here and not torch.cuda.is_available():
+        raise ConfigError("'cuda' but torch sees no CUDA device on this machine "
+                          "(torch.cuda.is_available() is false); use 'cpu' or 'auto'", "rollout.device")
+    if (cfg.runtime == "ray" and cfg.ray.worker_num_gpus == 0
+            and not os.environ.get("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES")):
+        raise ConfigError("'cuda', but rollout workers reserve no GPU (ray.worker_num_gpus = 0) and "
+                          "Ray hides the GPUs from an actor that reserves none; set "
+                          "ray.worker_num_gpus > 0 (fractions share a GPU) or use 'auto'", "rollout.device")
+
+
+def _check_learner_device(cfg: PoolConfig, address: str | None) -> None:
+    device = torch.device(cfg.learner.device)  # parsed already by LearnerConfig
+    if device.type != "cuda":
+        return
+    here = cfg.runtime == "serial" or is_local_ray(cfg, address)
+    if here and not torch.cuda.is_available():
+        raise ConfigError(f"{cfg.learner.device!r} but torch sees no CUDA device on this machine "
+                          "(torch.cuda.is_available() is false); use 'cpu'", "learner.device")
+    if here and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ConfigError(f"{cfg.learner.device!r} but this machine has {torch.cuda.device_count()} "
+                          "CUDA device(s)", "learner.device")
+    if (cfg.runtime == "ray" and cfg.ray.learner_num_gpus > 0 and device.index is not None
+            and not os.environ.get("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES")):
+        # a Ray actor sees only the GPUs it reserved, numbered from 0
+        seen = max(1, int(cfg.ray.learner_num_gpus))
+        if device.index >= seen:
+            raise ConfigError(f"{cfg.learner.device!r}, but a learner actor reserving "
+                              f"ray.learner_num_gpus = {cfg.ray.learner_num_gpus:g} sees its GPUs as "
+                              f"cuda:0..cuda:{seen - 1}", "learner.device")
+
+
+# --------------------------------------------------------------------------
+# Memory.
+
+BASE_PROCESS_BYTES = 256 * 2**20
+"""A Python process with torch, numpy and Ray imported, at rest (measured: ~258 MiB RSS)."""
+HLE_GAME_BYTES = 24 * 2**10
+"""One game slot of `envs.hanabi.HanabiVecEnv` in HLE objects (measured ~29 kB a game with
+its arrays, for full Hanabi)."""
+EPISODE_RECORD_BYTES = 1536
+"""A stored episode's Python records besides its arrays (measured ~1.5 kB)."""
+SLOT_BYTES = 40
+"""A replay slot's sum-tree leaves (2 x float64, power-of-two padded), generation, pointer."""
+WORKER_BUFFER_STEPS = 96
+"""Initial per-game length of a rollout worker's episode buffers (`pbt.rollout`)."""
+
+
+@dataclass(frozen=True)
+class Dims:
+    """The sizes of a variant that the estimate needs."""
+
+    obs_dim: int
+    num_actions: int
+    hand_size: int
+    max_length: int
+    """`max_game_length` of the variant."""
+
+
+def max_game_length(cfg: PoolConfig) -> int:
+    """Most moves a game of the variant can last.
+
+    Plays and discards before the deck runs out are deck - 2 x hand_size, and the last
+    round adds one move per player (2); hints need a token, and a token comes back only
+    with a discard or a completed firework (which takes >= `ranks` plays), so hints <=
+    max_information_tokens + discards. Hence length <= 2 (deck - 2 hand + 2) + tokens
+    (full Hanabi: 92; a hint-whenever-possible policy reaches 89). The signalling game
+    lasts 2 x rounds moves.
+    """
+    if getattr(cfg, "game", "hanabi") == "signal":  # envs/signal_game.py: 2 moves a round
+        return 2 * cfg.signal.rounds
+    e = cfg.env
+    deck = e.colors * sum(_rank_counts(e.ranks))
+    return 2 * (deck - e.players * e.hand_size + e.players) + e.max_information_tokens
+
+
+def variant_dims(cfg: PoolConfig) -> Dims:
+    from pbt.builder import env_dims  # one 1-game env: cheap
+
+    d = env_dims(cfg)
+    return Dims(d.obs_dim, d.num_actions, d.hand_size, max_game_length(cfg))
+
+
+def stored_step_bytes(d: Dims) -> int:
+    """Bytes of one step of a replay episode: both seats, observations bit-packed
+    (`replay.prioritized._EPISODE_ARRAYS`)."""
+    return (2 * math.ceil(d.obs_dim / 8) + 2 * d.num_actions + 2 * 2 + 1 + 4 + 2 * d.hand_size * 2 + 4)
+
+
+def unpacked_step_bytes(d: Dims) -> int:
+    """The same step with one byte per observation bit (a rollout worker's buffers)."""
+    return stored_step_bytes(d) - 2 * math.ceil(d.obs_dim / 8) + 2 * d.obs_dim
+
+
+def network_params(cfg: PoolConfig, d: Dims) -> int:
+    """Parameters of `agents.r2d2.RecurrentQNet` for this config."""
+    n = cfg.network
+    F, H, L = n.ff_hidden, n.lstm_hidden, n.lstm_layers
+    ff = (d.obs_dim * F + F) + (n.ff_layers - 1) * (F * F + F)
+    lstm = (4 * H * (F + H) + 8 * H) + (L - 1) * (4 * H * (2 * H) + 8 * H)
+    heads = (H * d.num_actions + d.num_actions) + ((H + 1) if n.dueling else 0)
+    if n.aux:
+        heads += H * d.hand_size * 3 + d.hand_size * 3
+    return ff + lstm + heads
+
+
+def _activation_bytes(cfg: PoolConfig, d: Dims) -> int:
+    """float32 activations of one seat-step through the network (obs, FF, LSTM gates and
+    states, heads)."""
+    n = cfg.network
+    return 4 * (d.obs_dim + 2 * n.ff_hidden * n.ff_layers + 6 * n.lstm_hidden * n.lstm_layers
+                + 6 * d.num_actions + 3 * d.hand_size * 3) + d.obs_dim
+
+
+@dataclass(frozen=True)
+class MemoryPart:
+    """One line of the estimate: `bytes` in each of `copies` processes of kind `process`."""
+
+    key: str
+    """The config key that scales this part."""
+    process: str
+    """'replay', 'learner', 'worker', 'store' or 'eval' (which process holds it under Ray)."""
+    copies: int
+    """How many such processes (policies, workers, 1)."""
+    bytes: int
+    """Bytes per process."""
+    what: str
+
+    @property
+    def total(self) -> int:
+        return self.copies * self.bytes
+
+
+def estimate_memory(cfg: PoolConfig, dims: Dims | None = None) -> list[MemoryPart]:
+    """The allocations of a run that grow with its config (see the module docstring)."""
+    d = dims or variant_dims(cfg)
+    T = d.max_length
+    P = len(cfg.population.policy_ids)
+    n = cfg.population.n_members
+    W, N = cfg.rollout.num_workers, cfg.rollout.games_per_worker
+    params_bytes = 4 * network_params(cfg, d)
+    buffers = 2 if cfg.population.train_br else 1
+    episode = T * stored_step_bytes(d) + EPISODE_RECORD_BYTES
+    act = _activation_bytes(cfg, d)
+
+    cap = WORKER_BUFFER_STEPS
+    while cap <= T:
+        cap *= 2
+    lstm_state = 2 * 2 * cfg.network.lstm_layers * cfg.network.lstm_hidden * 4  # (h, c), old and new
+    per_game = (HLE_GAME_BYTES + 8 * 2 * d.obs_dim + cap * unpacked_step_bytes(d)
+                + 2 * (act + lstm_state))
+    call_steps = N * cfg.rollout.steps_per_call * stored_step_bytes(d) * 2  # unpacked cut + packed copy
+
+    others = n - 1 if (cfg.learner.trajedi.alpha > 0 or cfg.learner.trajedi.monitor) else 0
+    sp_b, xp_b = cfg.learner.batch_size, (cfg.xp_batch_size if cfg.population.train_br else 0)
+    batch = T * (sp_b + xp_b) * unpacked_step_bytes(d)  # the collated batch (numpy, host)
+    if torch.device(cfg.learner.device).type == "cpu":  # else the activations are GPU memory
+        batch += T * 2 * (sp_b * (3 + others) + xp_b * 3) * act
+
+    pairs = P + (2 * n if cfg.population.br is not None else 0)
+    eval_bytes = pairs * cfg.eval.games * (2 * T + 32) + min(cfg.eval.games, 256) * per_game
+
+    return [
+        MemoryPart("replay.capacity", "replay", P, buffers * cfg.replay.capacity * (episode + SLOT_BYTES),
+                   f"{buffers} buffer(s) of {cfg.replay.capacity} episodes x {episode / 1e3:.1f} kB "
+                   f"(<= {T} steps) per policy"),
+        MemoryPart("rollout.games_per_worker", "worker", W, N * per_game,
+                   f"{N} games x {per_game / 1e3:.1f} kB per worker"),
+        MemoryPart("rollout.steps_per_call", "worker", W, call_steps,
+                   f"episodes of {N} games x {cfg.rollout.steps_per_call} steps per call"),
+        MemoryPart("learner.batch_size" if sp_b * (3 + others) >= xp_b * 3 else "xp_batch_size",
+                   "learner", P, batch,
+                   f"batches of {sp_b} SP + {xp_b} XP episodes x {T} steps x 2 seats, activations"),
+        MemoryPart("network", "learner", P, (5 + others) * params_bytes,
+                   f"{(5 + others)} copies of {params_bytes / 1e6:.1f} MB of weights per learner"),
+        MemoryPart("network", "worker", W, P * params_bytes, f"{P} networks per worker"),
+        MemoryPart("network", "store", 1, P * params_bytes, f"{P} snapshots"),
+        MemoryPart("eval.games", "eval", 1, eval_bytes,
+                   f"{pairs} pairings x {cfg.eval.games} evaluation games"),
+    ]
+
+
+def _processes(cfg: PoolConfig) -> dict[str, int]:
+    P = len(cfg.population.policy_ids)
+    return {"replay": P, "learner": P, "worker": cfg.rollout.num_workers, "store": 1, "eval": 1}
+
+
+def _meminfo_available() -> int | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import psutil
+
+        return int(psutil.virtual_memory().available)
+    except Exception:  # noqa: BLE001 - psutil missing or unsupported platform: no estimate
+        return None
+
+
+def _cgroup_room() -> int | None:
+    """Bytes this process's cgroup may still allocate (v2, then v1), None when unlimited."""
+    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
+                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
+                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
+        try:
+            limit = Path(limit_file).read_text().strip()
+            usage = int(Path(usage_file).read_text().strip())
+        except (OSError, ValueError):
+            continue
+        if limit == "max" or not limit.isdigit() or int(limit) >= 2**60:
+            return None
+        return max(int(limit) - usage, 0)
+    return None
+
+
+def available_memory() -> int | None:
+    """Bytes this machine can still give a new process: /proc/meminfo's MemAvailable (psutil
+    elsewhere), capped by a cgroup limit; None when unknown (the check is then skipped)."""
+    avail = _meminfo_available()
+    room = _cgroup_room()
+    if avail is None:
+        return room
+    return avail if room is None else min(avail, room)
+
+
+def _gib(b: float) -> str:
+    return f"{b / 2**30:.1f} GiB"
+
+
+def check_memory(cfg: PoolConfig, address: str | None = None, available: int | None = None,
+                 dims: Dims | None = None) -> None:
+    """ConfigError naming the dominant key when the run's estimated footprint exceeds the
+    memory available (`available`, default `available_memory()`): the whole run for
+    ``runtime: serial`` and local Ray, the largest process on a Ray cluster."""
+    avail = available_memory() if available is None else available
+    if avail is None:
+        return
+    parts = estimate_memory(cfg, dims)
+    procs = _processes(cfg)
+    if cfg.runtime == "serial" or is_local_ray(cfg, address):
+        where = ("in this process (runtime: serial)" if cfg.runtime == "serial"
+                 else "on this machine (local Ray: every actor runs here)")
+        count = 1 if cfg.runtime == "serial" else sum(procs.values()) + 1  # + the driver
+        need = sum(p.total for p in parts) + count * BASE_PROCESS_BYTES
+        culprit = max(parts, key=lambda p: p.total)
+        if count * BASE_PROCESS_BYTES > culprit.total:
+            key = ("rollout.num_workers" if procs["worker"] >= procs["learner"] + procs["replay"]
+                   else "population.n_members")
+            culprit = MemoryPart(key, "worker", count, BASE_PROCESS_BYTES,
+                                 f"{count} processes x {_gib(BASE_PROCESS_BYTES)} at rest")
+        size = culprit.total
+    else:
+        per_proc: dict[str, int] = {}
+        for p in parts:
+            per_proc[p.process] = per_proc.get(p.process, 0) + p.bytes
+        proc = max(per_proc, key=lambda k: per_proc[k])
+        need = per_proc[proc] + BASE_PROCESS_BYTES
+        culprit = max((p for p in parts if p.process == proc), key=lambda p: p.bytes)
+        size = culprit.bytes
+        where = f"in one {proc} process (Ray cluster: compared with this machine as a node)"
+    if need <= avail:
+        return
+    raise ConfigError(f"the run needs about {_gib(need)} of memory {where}, but {_gib(avail)} is "
+                      f"available; the largest part is {_gib(size)} for {culprit.what}: lower this "
+                      "value (estimate: pbt.preflight.estimate_memory)", culprit.key)
+
+
+def check_ray_address(cfg: PoolConfig, address: str | None = None, timeout_s: float = 5.0) -> None:
+    """A plain ``host:port`` cluster address must have something listening: Ray itself
+    retries such an address for minutes before it gives up. InputError at once otherwise
+    ('auto' and ray:// client addresses are left to Ray, which answers those quickly)."""
+    addr = address if address is not None else cfg.ray.address
+    if cfg.runtime != "ray" or addr is None:
+        return
+    host, sep, port = addr.rpartition(":")
+    if not sep or "://" in addr or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise InputError(f"ray address {addr!r}: cannot join a Ray cluster there (nothing answers: "
+                         f"{err.strerror or err})") from None
+
+
+def check_run(cfg: PoolConfig, address: str | None = None) -> None:
+    """Every machine check of a training run (devices, memory, the cluster address)."""
+    check_devices(cfg, address)
+    check_memory(cfg, address)
+    check_ray_address(cfg, address)
