@@ -71,7 +71,7 @@ class TrajediGuardConfig:
     J_hat >= J_ref - tolerance * |J_ref|. Our choice (not tuned)."""
     lr: float = 0.3
     """Step of the multiplier per update on the normalised violation (c - J_hat) / scale, > 0.
-    Our choice (tuned on the toy trees only, from 0.1 / 0.3 / 1.0; docs/guard_results_draft.md)."""
+    Our choice (tuned on the toy trees only, from 0.1 / 0.3 / 1.0; RESULTS.md, "The reward guard")."""
     ema: float = 0.9
     """Decay of the running return estimate, in (0, 1): J_hat <- ema * J_hat + (1 - ema) * R
     (the first observation initialises it); ~1 / (1 - ema) updates of memory. Our choice

@@ -15,7 +15,7 @@ alpha: 4.0               # paper's value on the incomplete tree; the paper gives
                          # complete tree, so the same weight is used there
 gamma: 1.0               # paper: gamma = 1 (plain trajectory JSD)
 estimator: both          # run eq. 6 ("tangent") and docs/design.md §6 ("exact", top-level results:
-                         # more solutions found at no cost in return, docs/guard_results_draft.md)
+                         # more solutions found at no cost in return, RESULTS.md, "The reward guard")
 guard:                   # reward guard of the TrajeDi settings (agents/guard.py); off = plain alpha
   mode: "off"            # "lagrange" or "gate" to turn it on (quote "off": YAML reads off as false)
 

@@ -51,7 +51,7 @@ import numpy as np
 from hanabi_learning_environment import pyhanabi
 
 from envs.hanabi_layout import EncodingLayout, all_permutations
-from envs.vec_env import IllegalActionError, StepOutput
+from envs.vec_env import IllegalActionError, StepOutput, check_actions
 from pbt.config import check
 
 ffi = pyhanabi.ffi
@@ -423,23 +423,7 @@ class HanabiVecEnv:
     # ------------------------------------------------------------------ internals
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
-        N, A = self.num_games, self.num_actions
-        if not isinstance(actions, np.ndarray):
-            raise TypeError(f"HanabiVecEnv.step: actions must be a numpy array of shape "
-                            f"[num_games={N}, 2], got {type(actions).__name__}")
-        if actions.shape != (N, 2):
-            raise ValueError(f"HanabiVecEnv.step: actions must have shape [num_games={N}, 2] "
-                             f"(one action per seat), got {actions.shape}")
-        if not np.issubdtype(actions.dtype, np.integer):
-            raise TypeError(f"HanabiVecEnv.step: actions must have an integer dtype "
-                            f"(shape [{N}, 2]), got {actions.dtype}")
-        act = actions.astype(np.int64, copy=False)
-        bad = (act < 0) | (act >= A)
-        if bad.any():
-            g, s = (int(i) for i in np.argwhere(bad)[0])
-            raise IllegalActionError(f"HanabiVecEnv.step: game {g}, seat {s}: action "
-                                     f"{int(act[g, s])} out of range [0, {A})")
-        return act
+        return check_actions(actions, self.num_games, self.num_actions, "HanabiVecEnv.step")
 
     def _illegal(self, act: np.ndarray, g: int) -> IllegalActionError:
         s = int(self._acting[g])

@@ -93,7 +93,7 @@ from typing import Optional
 import numpy as np
 
 from envs.hanabi_layout import all_permutations
-from envs.vec_env import IllegalActionError, StepOutput
+from envs.vec_env import IllegalActionError, StepOutput, check_actions
 from pbt.config import check
 
 _AUX_IS, _AUX_NOT = 0, 2
@@ -292,23 +292,7 @@ class SignalGameVecEnv:
     # ------------------------------------------------------------------ internals
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
-        N, A = self.num_games, self.num_actions
-        if not isinstance(actions, np.ndarray):
-            raise TypeError(f"SignalGameVecEnv.step: actions must be a numpy array of shape "
-                            f"[num_games={N}, 2], got {type(actions).__name__}")
-        if actions.shape != (N, 2):
-            raise ValueError(f"SignalGameVecEnv.step: actions must have shape [num_games={N}, 2] "
-                             f"(one action per seat), got {actions.shape}")
-        if not np.issubdtype(actions.dtype, np.integer):
-            raise TypeError(f"SignalGameVecEnv.step: actions must have an integer dtype "
-                            f"(shape [{N}, 2]), got {actions.dtype}")
-        act = actions.astype(np.int64, copy=False)
-        bad = (act < 0) | (act >= A)
-        if bad.any():
-            g, s = (int(i) for i in np.argwhere(bad)[0])
-            raise IllegalActionError(f"SignalGameVecEnv.step: game {g}, seat {s}: action "
-                                     f"{int(act[g, s])} out of range [0, {A})")
-        return act
+        return check_actions(actions, self.num_games, self.num_actions, "SignalGameVecEnv.step")
 
     def _illegal(self, act: np.ndarray, acting: np.ndarray, g: int) -> IllegalActionError:
         s = int(acting[g])

@@ -69,6 +69,29 @@ class IllegalActionError(ValueError):
     """An action that is not legal for its seat; the message names game, seat and legal moves."""
 
 
+def check_actions(actions: np.ndarray, num_games: int, num_actions: int, who: str) -> np.ndarray:
+    """``actions`` as an [N, 2] int64 array, after the checks every env's ``step`` makes
+    (type, shape, integer dtype, range); `who` names the caller in the messages (e.g.
+    ``"HanabiVecEnv.step"``). Legality per seat is the env's own check."""
+    N, A = num_games, num_actions
+    if not isinstance(actions, np.ndarray):
+        raise TypeError(f"{who}: actions must be a numpy array of shape "
+                        f"[num_games={N}, 2], got {type(actions).__name__}")
+    if actions.shape != (N, 2):
+        raise ValueError(f"{who}: actions must have shape [num_games={N}, 2] "
+                         f"(one action per seat), got {actions.shape}")
+    if not np.issubdtype(actions.dtype, np.integer):
+        raise TypeError(f"{who}: actions must have an integer dtype "
+                        f"(shape [{N}, 2]), got {actions.dtype}")
+    act = actions.astype(np.int64, copy=False)
+    bad = (act < 0) | (act >= A)
+    if bad.any():
+        g, s = (int(i) for i in np.argwhere(bad)[0])
+        raise IllegalActionError(f"{who}: game {g}, seat {s}: action "
+                                 f"{int(act[g, s])} out of range [0, {A})")
+    return act
+
+
 class VecEnv(Protocol):
     """What the system reads of a batched env (`HanabiVecEnv`, `SignalGameVecEnv`)."""
 

@@ -313,7 +313,7 @@ def run(cfg: ToyTreesConfig, out: Path) -> dict[str, Any]:
                                 for s in SETTINGS)
             print(f"[{clock():6.1f}s] {tree}/{est} full coverage: {summary}", flush=True)
     # the headline results: 'exact' when both run (it beats 'tangent' on the measured tables,
-    # docs/guard_results_draft.md); the training order (tangent first) keeps every number as is
+    # RESULTS.md, "The reward guard"); the training order (tangent first) keeps every number as is
     headline = "exact" if cfg.estimator == "both" else cfg.estimator
     results: dict[str, Any] = dict(by_est[headline])
     results["estimator"] = headline
