@@ -30,10 +30,16 @@ class BudgetConfig:
     """Moves made in training games, summed over all workers (evaluation games not counted)."""
     max_wall_s: float = 0.0
     """Stop after this many seconds of wall time as well (0 = no time limit)."""
+    max_cpu_s: float = 0.0
+    """Stop after this many CPU seconds of the training process as well (0 = no limit; only
+    with `runtime: serial`, whose one process does all the work). Unlike wall time, a CPU budget
+    does not shrink when other jobs share the machine, so runs compared "at equal CPU" stay
+    comparable on a busy machine. Counted over all the process's threads."""
 
     def __post_init__(self) -> None:
         check(self.total_env_steps >= 1, "total_env_steps", "must be >= 1")
         check(self.max_wall_s >= 0, "max_wall_s", "must be >= 0")
+        check(self.max_cpu_s >= 0, "max_cpu_s", "must be >= 0")
 
 
 @dataclass
@@ -192,6 +198,9 @@ class PoolConfig:
               f"must be >= the batch sizes ({need}): a buffer cannot be sampled below its batch size")
         check(self.replay.capacity >= self.flow.warmup_episodes, "replay.capacity",
               f"must be >= flow.warmup_episodes ({self.flow.warmup_episodes})")
+        if self.budget.max_cpu_s and self.runtime != "serial":
+            raise ConfigError("needs runtime: serial (on Ray the work runs in other processes, "
+                              "whose CPU time the driver does not see)", "budget.max_cpu_s")
         if self.eval.every_env_steps and self.eval.every_env_steps < self.rollout.games_per_worker:
             raise ConfigError("must be 0 or at least rollout.games_per_worker", "eval.every_env_steps")
 

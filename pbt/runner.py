@@ -119,6 +119,7 @@ class RunnerBase(abc.ABC):
         self.logdir = Path(logdir)
         self.resume_from = Path(resume) if resume is not None else None
         self.elapsed_before = 0.0  # wall seconds of earlier sessions of this run (resume)
+        self.cpu_before = 0.0  # CPU seconds of this process in earlier sessions (resume)
         self.resumes = 0  # sessions before this one (0: a fresh run); seeds the rollout workers
         # One run at a time in a run directory: the lock comes before anything there is read
         # (another run may be writing checkpoints) or written; a directory that is not there
@@ -154,6 +155,7 @@ class RunnerBase(abc.ABC):
         self._ckpt_key: tuple | None = None
         self._ckpt_final = False
         self._t_start = time.monotonic()
+        self._cpu_start = time.process_time()
         self._steps_at_start = 0
         self._last_progress = self._last_tb = self._last_ckpt = time.monotonic()
         self._next_eval = cfg.eval.every_env_steps or None
@@ -223,7 +225,7 @@ class RunnerBase(abc.ABC):
             meta = {
                 "env_steps": self.coord.env_steps, "episodes": self.coord.episodes,
                 "updates": {str(k): v for k, v in self.coord.updates.items()},
-                "elapsed_s": self.elapsed(), "resumes": self.resumes,
+                "elapsed_s": self.elapsed(), "cpu_s": self.cpu_elapsed(), "resumes": self.resumes,
                 "worker_restarts": self.worker_restarts, "final": final,
                 "replay_saved": self.cfg.checkpoint.save_replay,
                 "torch_version": torch.__version__,
@@ -280,6 +282,7 @@ class RunnerBase(abc.ABC):
         # warm-up restarts from what the buffers hold (nothing when the replay was not saved)
         self.coord.set_stored(self.buffer_counts())
         self.elapsed_before = float(reader.meta.get("elapsed_s", 0.0))
+        self.cpu_before = float(reader.meta.get("cpu_s", 0.0))
         self.resumes = int(reader.meta.get("resumes", 0)) + 1
         self.worker_restarts = int(reader.meta.get("worker_restarts", 0))
         self._steps_at_start = self.coord.env_steps
@@ -298,9 +301,15 @@ class RunnerBase(abc.ABC):
     def elapsed(self) -> float:
         return self.elapsed_before + (time.monotonic() - self._t_start)
 
+    def cpu_elapsed(self) -> float:
+        """CPU seconds of this process in this run, earlier sessions included."""
+        return self.cpu_before + (time.process_time() - self._cpu_start)
+
     def budget_left(self) -> bool:
         b = self.cfg.budget
         if self.coord.env_steps >= b.total_env_steps:
+            return False
+        if b.max_cpu_s and self.cpu_elapsed() >= b.max_cpu_s:
             return False
         return not (b.max_wall_s and self.elapsed() >= b.max_wall_s)
 

@@ -210,6 +210,7 @@ def test_unusable_config_files_are_one_cli_line(tmp_path, capsys):
     ("learner.device=gpu0", "learner.device", "a torch device string"),
     ("learner.device=cuda:x", "learner.device", "a torch device string"),
     ("learner.device=meta", "learner.device", "must be 'cpu' or 'cuda[:k]'"),
+    ("budget.max_cpu_s=60", "budget.max_cpu_s", "needs runtime: serial"),
 ])
 def test_values_refused_when_loaded(override, key, words):
     with pytest.raises(ConfigError) as info:

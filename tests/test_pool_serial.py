@@ -115,3 +115,17 @@ def test_cli_errors_are_one_clear_line(tmp_path: Path, trained: Path, capsys):
     assert _run(broken, 9999, resume=True) == 2
     err = capsys.readouterr().err
     assert "learner_0.pt" in err and "truncated" in err
+
+
+def test_cpu_budget_stops_a_serial_run_and_survives_resume(tmp_path: Path):
+    # a huge step budget, so only the CPU budget can end the run
+    run = tmp_path / "cpu"
+    assert _run(run, 10**8, "budget.max_cpu_s=4") == 0
+    meta = open_checkpoint(latest_checkpoint(run)).meta
+    # the run stops at the first check past its budget: one loop iteration over at most
+    assert 4.0 <= meta["cpu_s"] < 12.0, meta["cpu_s"]
+    steps = meta["env_steps"]
+    # a resume with a larger budget goes on from the CPU seconds already spent
+    assert _run(run, 10**8, "budget.max_cpu_s=8", resume=True) == 0
+    meta = open_checkpoint(latest_checkpoint(run)).meta
+    assert 8.0 <= meta["cpu_s"] < 16.0 and meta["env_steps"] > steps
