@@ -49,7 +49,7 @@ from agents.guard import RewardGuard, TrajediGuardConfig
 from agents.losses import aux_loss, double_q_bootstrap, n_step_targets, sequence_priorities, td_loss
 from agents.r2d2 import NetworkConfig, RecurrentQNet, StackedQNets, network_meta, policy_log_probs
 from pbt.config import check, to_dict
-from pbt.core import Batch, Snapshot
+from pbt.core import STEP_SPECS, Batch, Snapshot
 
 # Batches that arrive through Ray are read-only views into its object store; the learner
 # only reads them, so torch's warning about non-writable arrays does not apply.
@@ -353,11 +353,9 @@ class R2D2Learner:
         checked here on the host so the device copy needs no check. ValueError naming the field."""
         n = self.net
         B, T = batch.mask.shape
-        expect = {"obs": (B, T, 2, n.obs_dim), "legal": (B, T, 2, n.num_actions),
-                  "action": (B, T, 2), "acting": (B, T), "reward": (B, T),
-                  "aux": (B, T, 2, n.hand_size), "aux_mask": (B, T, 2, n.hand_size),
-                  "logp_mu": (B, T), "length": (B,), "train_seat": (B, 2), "is_weight": (B,),
-                  "policy_ids": (B, 2)}
+        sizes = {"T": T, "D": n.obs_dim, "A": n.num_actions, "H": n.hand_size}
+        expect = {spec.name: (B, *spec.shape(sizes)) for spec in STEP_SPECS}  # obs [B, T, 2, D], ...
+        expect.update({"length": (B,), "train_seat": (B, 2), "is_weight": (B,), "policy_ids": (B, 2)})
         for key, shape in expect.items():
             got = tuple(np.shape(getattr(batch, key)))
             if got != shape:

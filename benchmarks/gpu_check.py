@@ -50,7 +50,7 @@ from pbt.core import Match  # noqa: E402
 from pbt.pool_config import PoolConfig  # noqa: E402
 from pbt.preflight import check_run  # noqa: E402
 from pbt.rollout import RolloutWorker  # noqa: E402
-from pbt.runner import SerialRunner  # noqa: E402
+from pbt.runner import RunSummary, SerialRunner  # noqa: E402
 from replay.collate import collate  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
@@ -163,7 +163,7 @@ class _TimedRunner(SerialRunner):
 
     loop_end: float | None = None
 
-    def finish(self) -> dict[str, Any]:
+    def finish(self) -> RunSummary:
         self.loop_end = time.monotonic()
         return super().finish()
 
@@ -178,17 +178,17 @@ def serial(size: dict[str, Any], device: str, dry: bool) -> dict[str, Any]:
         summary = runner.run()
         end = time.monotonic()
     loop_s = (runner.loop_end or end) - t0
-    total_updates = sum(summary["updates"].values())
+    total_updates = sum(summary.updates.values())
     out: dict[str, Any] = {
         "serial_config": size["config"], "serial_loop_s": round(loop_s, 1),
         "serial_final_eval_s": round(end - (runner.loop_end or end), 1),
-        "serial_updates": {str(k): v for k, v in summary["updates"].items()},
+        "serial_updates": {str(k): v for k, v in summary.updates.items()},
         "serial_updates_per_s": round(total_updates / loop_s, 3),
-        "serial_env_steps": summary["env_steps"],
-        "serial_env_steps_per_s": round(summary["env_steps"] / loop_s, 1),
+        "serial_env_steps": summary.env_steps,
+        "serial_env_steps_per_s": round(summary.env_steps / loop_s, 1),
         "serial_eval_games": cfg.eval.games,
     }
-    out.update({f"serial_{k.replace('/', '_')}": round(v, 3) for k, v in summary["eval"].items()
+    out.update({f"serial_{k.replace('/', '_')}": round(v, 3) for k, v in summary.eval.items()
                 if k.startswith("eval/sp/")})
     return out
 

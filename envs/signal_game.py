@@ -297,6 +297,7 @@ class SignalGameVecEnv:
     def _illegal(self, act: np.ndarray, acting: np.ndarray, g: int) -> IllegalActionError:
         s = int(acting[g])
         a, other = int(act[g, s]), int(act[g, 1 - s])
+        assert self._legal is not None  # step() checked reset() ran before calling this
         if other != self.noop:
             return IllegalActionError(
                 f"SignalGameVecEnv.step: game {g}, seat {1 - s} is not acting and must give the "

@@ -1,10 +1,10 @@
 """Tables and figures over evaluation games (Table 1, Figure 5): numpy and matplotlib only.
 
-Used by ``launch/evaluate.py`` and by the training runners for TensorBoard
-images at each periodic evaluation. Inputs are the `PairResult` records of
-`pbt.evaluation.play_pairs` (only their ``scores``, ``bombed``, ``moves`` and
-``max_score`` are read), keyed by the ordered pair of policy ids ``(seat 0,
-seat 1)``. Figures are drawn with matplotlib's Agg canvas (no pyplot, no
+Used by `pbt.report` (``launch/evaluate.py``) and by the training runners for
+TensorBoard images at each periodic evaluation. Inputs are games of pairings
+(`PairGames`: the `PairResult` records of `pbt.evaluation.play_pairs`, which
+imports this module, not the other way round), keyed by the ordered pair of
+policy ids ``(seat 0, seat 1)``. Figures are drawn with matplotlib's Agg canvas (no pyplot, no
 display) and returned as PNG bytes.
 
 Conventions:
@@ -23,21 +23,38 @@ import io
 import math
 import re
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from pbt.evaluation import PairResult
-
 Pair = tuple[int, int]
+
+
+class PairGames(Protocol):
+    """What the tables and figures read of one pairing's games (`pbt.evaluation.PairResult`)."""
+
+    @property
+    def scores(self) -> np.ndarray:
+        """[G] int final score of each game."""
+
+    @property
+    def bombed(self) -> np.ndarray | None:
+        """[G] bool: the game was lost by losing the last life token (None: not recorded)."""
+
+    @property
+    def moves(self) -> np.ndarray:
+        """[G, T_max] int acting seat's move per step, -1 after the game's end."""
+
+    @property
+    def max_score(self) -> int:
+        """The variant's perfect score."""
 
 
 # --------------------------------------------------------------------------
 # Scores.
 
 
-def xp_matrix(results: Mapping[Pair, PairResult], agents: Sequence[int]) -> np.ndarray:
+def xp_matrix(results: Mapping[Pair, PairGames], agents: Sequence[int]) -> np.ndarray:
     """[K, K] float: entry (i, j) = mean score of agents[i] in seat 0 with agents[j] in seat 1.
 
     Seat 0 makes the first move of every game (HLE ``random_start_player`` is off).
@@ -101,7 +118,7 @@ class ScoreStats:
         return {k: _json_float(v) for k, v in asdict(self).items()}
 
 
-def score_stats(results: Mapping[Pair, PairResult], units: Sequence[Sequence[Pair]]
+def score_stats(results: Mapping[Pair, PairGames], units: Sequence[Sequence[Pair]]
                 ) -> ScoreStats | None:
     """`ScoreStats` over `units`, each a list of pairings whose games pool into one unit
     (an agent's SP pairing, or both seat orders of two agents); None when there are none."""
@@ -118,8 +135,8 @@ def score_stats(results: Mapping[Pair, PairResult], units: Sequence[Sequence[Pai
     n = len(units)
     se = float(means.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
     se_games = float(pooled.std(ddof=1) / math.sqrt(len(pooled))) if len(pooled) > 1 else float("nan")
-    bombed = [results[p].bombed for p in pairs]
-    bomb = float(np.concatenate(bombed).mean()) if all(b is not None for b in bombed) else float("nan")
+    bombed = [b for p in pairs if (b := results[p].bombed) is not None]
+    bomb = float(np.concatenate(bombed).mean()) if len(bombed) == len(pairs) else float("nan")
     perfect = float(np.concatenate([np.asarray(results[p].scores) == results[p].max_score
                                     for p in pairs]).mean())
     return ScoreStats(float(pooled.mean()), se, se_games, bomb, perfect, n, int(len(pooled)))
@@ -140,7 +157,7 @@ def xp_units(agents: Sequence[int]) -> list[list[Pair]]:
     return [[(a, b), (b, a)] for i, a in enumerate(agents) for b in agents[i + 1:]]
 
 
-def method_summary(results: Mapping[Pair, PairResult], agents: Sequence[int]
+def method_summary(results: Mapping[Pair, PairGames], agents: Sequence[int]
                    ) -> dict[str, ScoreStats | None]:
     """{"sp": stats over agents' SP games, "xp": stats over unordered pairs of different
     agents, both seat orders each}.
@@ -381,7 +398,7 @@ def action_matrix_png(matrix: np.ndarray, move_names: Sequence[str], title: str)
     return _png(fig)
 
 
-def eval_figures(results: Mapping[Pair, PairResult], policy_names: Mapping[int, str],
+def eval_figures(results: Mapping[Pair, PairGames], policy_names: Mapping[int, str],
                  move_names: Sequence[str], title: str = "") -> dict[str, bytes]:
     """TensorBoard images of one periodic evaluation: PNG bytes by tag.
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
@@ -48,8 +48,22 @@ SampleKey = tuple[np.ndarray, np.ndarray]
 """(slots [B], generations [B]) of a sampled batch: what a priority update needs."""
 
 
+@overload
+def sample_key(batch: Batch) -> SampleKey: ...
+@overload
+def sample_key(batch: None) -> None: ...
+@overload
+def sample_key(batch: Batch | None) -> SampleKey | None: ...
+
+
 def sample_key(batch: Batch | None) -> SampleKey | None:
-    return None if batch is None else (batch.indices, batch.generations)
+    """The batch's (indices, generations); None for no batch. A batch that did not come
+    from a replay buffer (no generations) has no key: ValueError."""
+    if batch is None:
+        return None
+    if batch.generations is None:
+        raise ValueError("sample_key: the batch has no generations (not sampled from a replay buffer)")
+    return (batch.indices, batch.generations)
 
 
 class PolicyBuffers:

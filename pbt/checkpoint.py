@@ -946,6 +946,7 @@ def resume_checkpoint(path: str | Path, hashes: bool = False) -> Path:
     p = Path(path)
     if not p.exists():
         raise CheckpointError(f"checkpoint path {p} does not exist")
+    newest: Path | None
     if (p / MANIFEST).exists() or p.name.startswith(CKPT_PREFIX):
         newest = p
     else:

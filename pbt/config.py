@@ -415,8 +415,8 @@ def describe(cls: type, _prefix: str = "") -> str:
             continue
         if f.default is not dataclasses.MISSING:
             default = repr(f.default)
-        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            default = repr(f.default_factory())  # type: ignore[misc]
+        elif f.default_factory is not dataclasses.MISSING:
+            default = repr(f.default_factory())
         else:
             default = "required"
         lines.append(f"{key}: {_type_name(tp)} = {default}  -- {docs.get(f.name, '')}".rstrip(" -"))

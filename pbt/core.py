@@ -15,22 +15,37 @@ Data flows one way::
 Policy ids: population members are ``0 .. n-1``; the common best response
 (BR) is ``n`` (see `br_id`). A match names the policy in each seat.
 
-Usage of the protocols (the serial runner does exactly this; the Ray layer
-only places the same objects on processes)::
+Usage of the protocols below (`pbt.runner.SerialRunner` does exactly this; the Ray runtime
+only places the same objects on processes, with proxies that make the calls remote)::
 
-    while not done:
-        for episode in worker.run(matches, snapshots):      # Actor
-            replays[episode.policy_ids].add(episode)        # Replay
-        batch = replay.sample(batch_size)                   # Batch
-        extras = learner.update(batch, None, member_snapshots)   # Learner
-        replay.update_priorities(batch.indices, extras["sp_priorities"], batch.generations)
-        store.put(learner.snapshot())                       # Snapshot
+    for worker in workers:                                   # Actor (RolloutWorker)
+        worker.set_matches(coordinator.matches())
+    while budget_left:
+        for worker in workers:
+            worker.set_snapshots(store.newer_than(worker.versions))        # Store
+            episodes, stats = worker.run(num_steps)
+            for (policy_id, kind), group in route(episodes).items():
+                buffers[policy_id].add(group)                # SP -> SPB_i; XP -> XPB_i, XPB_BR
+            coordinator.record_rollout(stats)
+        ready = [p for p in policy_ids if coordinator.may_update(p) and buffers[p].can_sample()]
+        for policy_id in ready:                              # repeated while any is ready
+            result = trainers[policy_id].train(1)            # pbt.trainer.PolicyTrainer
+            coordinator.record_update(policy_id, result.num_updates, result.sampled)
+
+and one `PolicyTrainer.train` step is::
+
+    sp, xp = replay.sample()                                 # Replay -> Batch, Batch | None
+    extras = learner.update(sp, xp, member_snapshots)        # Learner
+    replay.update_priorities(sample_key(sp), extras["sp_priorities"],
+                             sample_key(xp), extras.get("xp_priorities"))
+    if learner.num_updates % publish_every == 0:
+        store.put(learner.snapshot())                        # Snapshot
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, Sequence
+from typing import Any, Iterable, Literal, Protocol, Sequence
 
 import numpy as np
 
@@ -55,6 +70,95 @@ class Match:
     kind: EpisodeKind
 
 
+# --------------------------------------------------------------------------
+# The episode spec table: shape, dtype and meaning of every array of an `Episode`, written
+# once. `Episode.validate`, `EpisodeBatch`, the replay's checks, storage and state file
+# (`replay.prioritized`), `replay.collate.collate` and the learner's batch check read it.
+
+NOOP: Literal["noop"] = "noop"
+"""`FieldSpec.pad` meaning "the no-op move": index A - 1 in a move index, and in a mask over
+the moves (last axis A) only that index set."""
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One array field of an `Episode`."""
+
+    name: str
+    dims: tuple[int | str, ...]
+    """Axis sizes: an int is fixed (2 seats); a letter is set by the game: T moves in the
+    episode, D observation bits, A moves + the no-op, H hand slots, C colours."""
+    dtype: np.dtype[Any]
+    """Exact dtype in an Episode, in replay memory and in a replay state file."""
+    doc: str
+    batch_dtype: np.dtype[Any] | None
+    """Dtype in a `Batch` (seat and move indices widen to int64 for torch); None: the field
+    is not part of a Batch."""
+    pad: float | Literal["noop"] = 0
+    """Value of a Batch's padding steps (t >= the episode's T)."""
+
+    @property
+    def per_step(self) -> bool:
+        """Leading axis T: concatenated along time in `EpisodeBatch` and the replay state."""
+        return self.dims[0] == "T"
+
+    @property
+    def ndim(self) -> int:
+        return len(self.dims)
+
+    def shape(self, sizes: dict[str, int]) -> tuple[int, ...]:
+        """The shape with each letter replaced by ``sizes[letter]``."""
+        return tuple(d if isinstance(d, int) else int(sizes[d]) for d in self.dims)
+
+    def leading(self, T: int) -> tuple[int, ...]:
+        """The leading axes known from T alone: (T, 2) of [T, 2, D]; (2,) of [2, C]."""
+        out: list[int] = []
+        for d in self.dims:
+            if d != "T" and not isinstance(d, int):
+                break
+            out.append(T if d == "T" else int(d))
+        return tuple(out)
+
+    def describe(self, *lead: str) -> str:
+        """``[T, 2, D] uint8``, the shape and dtype as the docs write them; `lead` names axes
+        in front (``describe("N")``: ``[N, 2, C] int8``, N of them stacked)."""
+        return f"[{', '.join(str(d) for d in (*lead, *self.dims))}] {self.dtype}"
+
+
+def _field(name: str, dims: tuple[int | str, ...], dtype: Any, batch_dtype: Any, doc: str,
+           pad: float | Literal["noop"] = 0) -> FieldSpec:
+    return FieldSpec(name, dims, np.dtype(dtype), doc,
+                     None if batch_dtype is None else np.dtype(batch_dtype), pad)
+
+
+EPISODE_FIELDS: tuple[FieldSpec, ...] = (
+    _field("obs", ("T", 2, "D"), np.uint8, np.uint8,
+           "seat s's encoding before move t (last action zeroed if hidden); binary, stored "
+           "bit-packed in replay (`pack_obs`: last axis ceil(D / 8))"),
+    _field("legal", ("T", 2, "A"), np.bool_, np.bool_,
+           "legal moves of seat s at step t; A = game moves + 1, the last index is the no-op, "
+           "legal for (and only for) the seat that is not acting", pad=NOOP),
+    _field("action", ("T", 2), np.int16, np.int64,
+           "the move seat s chose at step t (the no-op index when not acting)", pad=NOOP),
+    _field("acting", ("T",), np.int8, np.int64, "the seat that moved at step t"),
+    _field("reward", ("T",), np.float32, np.float32,
+           "score change caused by move t (HLE: losing the last life zeroes the score)"),
+    _field("aux", ("T", 2, "H"), np.int8, np.int64,
+           "class of seat s's own card in each hand slot at step t: 0 playable now, "
+           "1 discardable (already played on its firework), 2 other", pad=2),
+    _field("aux_mask", ("T", 2, "H"), np.bool_, np.bool_, "the slot holds a card"),
+    _field("logp_mu", ("T",), np.float32, np.float32,
+           "log mu(a_t | tau_t) of the acting seat's move under the behaviour policy"),
+    _field("colour_perm", (2, "C"), np.int8, None,
+           "Other-Play colour permutation of each seat (identity when off)"),
+)
+"""Every array field of `Episode`, in its declaration order (the replay state file's order)."""
+
+EPISODE_FIELD: dict[str, FieldSpec] = {f.name: f for f in EPISODE_FIELDS}
+
+STEP_SPECS: tuple[FieldSpec, ...] = tuple(f for f in EPISODE_FIELDS if f.per_step)
+
+
 @dataclass
 class Episode:
     """One finished two-player Hanabi game, both seats, as a learner replays it.
@@ -65,28 +169,21 @@ class Episode:
     true colour ``c`` as ``colour_perm[s, c]``; its observations, legal masks
     and actions are all expressed in those renamed colours, so replaying an
     episode needs nothing beyond this record.
+
+    The arrays, as `EPISODE_FIELDS` specifies them (s is the seat, t the step):
     """
 
+    # Arrays: shape, dtype and meaning of each are in EPISODE_FIELDS (above), appended to
+    # this docstring after the class; validate() and the replay check them from there.
     obs: np.ndarray
-    """[T, 2, D] uint8: seat s's encoding before move t (last action zeroed if hidden)."""
     legal: np.ndarray
-    """[T, 2, A] bool: legal moves of seat s at step t; A = game moves + 1, the last index is
-    the no-op, legal for (and only for) the seat that is not acting."""
     action: np.ndarray
-    """[T, 2] int16: the move seat s chose at step t (the no-op index when not acting)."""
     acting: np.ndarray
-    """[T] int8: the seat that moved at step t."""
     reward: np.ndarray
-    """[T] float32: score change caused by move t (HLE: losing the last life zeroes the score)."""
     aux: np.ndarray
-    """[T, 2, H] int8: class of seat s's own card in each hand slot at step t:
-    0 playable now, 1 discardable (already played on its firework), 2 other."""
     aux_mask: np.ndarray
-    """[T, 2, H] bool: the slot holds a card."""
     logp_mu: np.ndarray
-    """[T] float32: log mu(a_t | tau_t) of the acting seat's move under the behaviour policy."""
     colour_perm: np.ndarray
-    """[2, C] int8: Other-Play colour permutation of each seat (identity when off)."""
     policy_ids: tuple[int, int]
     """Policy that controlled seat 0 and seat 1."""
     policy_versions: tuple[int, int]
@@ -111,24 +208,22 @@ class Episode:
         T = self.length
         if T < 1:
             raise ValueError("Episode: empty episode (T = 0)")
-        expect = {
-            "obs": (T, 2), "legal": (T, 2), "action": (T, 2), "reward": (T,),
-            "aux": (T, 2), "aux_mask": (T, 2), "logp_mu": (T,),
-        }
-        for name, lead in expect.items():
-            arr = getattr(self, name)
+        for spec in EPISODE_FIELDS:  # leading axes only; the replay checks ndim and dtype
+            lead, arr = spec.leading(T), getattr(self, spec.name)
             if tuple(arr.shape[: len(lead)]) != lead:
-                raise ValueError(f"Episode.{name}: expected leading shape {lead}, got {arr.shape}")
-        if self.colour_perm.shape[0] != 2:
-            raise ValueError(f"Episode.colour_perm: expected [2, C], got {self.colour_perm.shape}")
+                raise ValueError(f"Episode.{spec.name}: expected leading shape {lead} of "
+                                 f"{spec.describe()}, got {arr.shape}")
         if self.kind == "sp" and self.policy_ids[0] != self.policy_ids[1]:
             raise ValueError(f"Episode: kind 'sp' with two policies {self.policy_ids}")
         if self.kind == "xp" and self.policy_ids[0] == self.policy_ids[1]:
             raise ValueError(f"Episode: kind 'xp' with one policy {self.policy_ids}")
 
 
-STEP_FIELDS = ("obs", "legal", "action", "acting", "reward", "aux", "aux_mask", "logp_mu")
-"""The per-step arrays of an `Episode` (leading axis T)."""
+if Episode.__doc__ is not None:  # None under python -OO
+    Episode.__doc__ += "".join(f"\n    - ``{f.name}`` {f.describe()}: {f.doc}." for f in EPISODE_FIELDS)
+
+STEP_FIELDS: tuple[str, ...] = tuple(f.name for f in STEP_SPECS)
+"""The per-step arrays of an `Episode` (leading axis T), in `EPISODE_FIELDS` order."""
 
 
 # --------------------------------------------------------------------------
@@ -275,19 +370,20 @@ class EpisodeBatch:
 class Batch:
     """Episodes sampled from one replay buffer, padded to the longest (T).
 
-    Padding steps have ``mask`` False, zero observations, a legal mask with
-    only the no-op set, and zero reward, so a network can run over them
-    without NaNs; every loss must weight them by ``mask``.
+    The step fields (obs .. logp_mu) are those of `EPISODE_FIELDS` with B in front, in each
+    spec's ``batch_dtype``; padding steps hold the spec's ``pad``: ``mask`` False, zero
+    observations, a legal mask with only the no-op set, and zero reward, so a network can
+    run over them without NaNs; every loss must weight them by ``mask``.
     """
 
-    obs: np.ndarray          # [B, T, 2, D] uint8
-    legal: np.ndarray        # [B, T, 2, A] bool
-    action: np.ndarray       # [B, T, 2] int64
-    acting: np.ndarray       # [B, T] int64 (0 on padding)
-    reward: np.ndarray       # [B, T] float32
-    aux: np.ndarray          # [B, T, 2, H] int64
-    aux_mask: np.ndarray     # [B, T, 2, H] bool
-    logp_mu: np.ndarray      # [B, T] float32
+    obs: np.ndarray          # [B, T, 2, D]
+    legal: np.ndarray        # [B, T, 2, A]
+    action: np.ndarray       # [B, T, 2]
+    acting: np.ndarray       # [B, T]
+    reward: np.ndarray       # [B, T]
+    aux: np.ndarray          # [B, T, 2, H]
+    aux_mask: np.ndarray     # [B, T, 2, H]
+    logp_mu: np.ndarray      # [B, T]
     mask: np.ndarray         # [B, T] bool: step t exists in episode b
     length: np.ndarray       # [B] int64
     train_seat: np.ndarray   # [B, 2] bool: seats whose transitions the learner trains on
@@ -315,48 +411,78 @@ class Snapshot:
 
 
 # --------------------------------------------------------------------------
-# Protocols: what each role offers. The serial runner and the Ray actors talk
-# to components only through these methods.
+# Protocols: what each role offers, as the runners and `pbt.trainer.PolicyTrainer` use it.
+# The classes named in each docstring satisfy them structurally; the Ray runtime's proxies
+# (`pbt.ray_runtime`) satisfy them by forwarding each call to an actor.
 
 
 class Actor(Protocol):
-    """Plays matches with the latest snapshots it has; returns finished games."""
+    """Plays matches with the latest snapshots it was given (`pbt.rollout.RolloutWorker`)."""
 
-    def set_snapshots(self, snapshots: Sequence[Snapshot]) -> None: ...
+    @property
+    def versions(self) -> dict[int, int]:
+        """Snapshot version held per policy id (-1: none yet); what `Store.newer_than` compares."""
+        ...
 
-    def run(self, matches: Sequence[Match], num_steps: int) -> list[Episode]: ...
+    def set_matches(self, matches: Sequence[Match]) -> None: ...
+
+    def set_snapshots(self, snapshots: dict[int, Snapshot] | Sequence[Snapshot]) -> None: ...
+
+    def run(self, num_steps: int) -> tuple[list[Episode], RolloutStats]:
+        """Step every game `num_steps` times; the games that finished, and the call's stats."""
+        ...
 
 
 class Replay(Protocol):
-    """Prioritized store of whole episodes."""
+    """A policy's SP and XP buffers as its learner reads them (`pbt.builder.PolicyBuffers`).
 
-    def add(self, episode: Episode, priority: float | None = None) -> int: ...
+    Episodes go in through `PolicyBuffers.add` (serial) or the replay actor's `add_batch`
+    (Ray), at the destinations `route` gives.
+    """
 
-    def sample(self, batch_size: int, learner_id: int | None = None) -> Batch: ...
+    def sample(self) -> tuple[Batch, Batch | None] | None:
+        """(SP batch, XP batch or None where the policy trains on no XP), or None while a
+        buffer holds less than a batch."""
+        ...
 
-    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray,
-                          generations: np.ndarray) -> int: ...
-
-    def __len__(self) -> int: ...
-
-    def state_dict(self) -> dict[str, Any]: ...
-
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def update_priorities(self, sp: tuple[np.ndarray, np.ndarray], sp_prio: np.ndarray,
+                          xp: tuple[np.ndarray, np.ndarray] | None,
+                          xp_prio: np.ndarray | None) -> None:
+        """New priorities ([B] float64) of a sampled batch, addressed by its (slots [B],
+        generations [B]) (`pbt.builder.sample_key`)."""
+        ...
 
 
 class Learner(Protocol):
-    """Owns one policy's networks and optimiser; consumes only its own buffers."""
+    """Owns one policy's networks and optimiser (`agents.learner.R2D2Learner`)."""
 
     policy_id: int
+    num_updates: int
+    """Gradient steps taken; the version of the next snapshot."""
 
     def update(self, sp_batch: Batch | None, xp_batch: Batch | None,
-               members: Sequence[Snapshot]) -> dict[str, Any]: ...
+               members: Sequence[Snapshot] = ()) -> dict[str, Any]:
+        """One gradient step; scalars for the logger plus "sp_priorities" / "xp_priorities"."""
+        ...
 
     def snapshot(self) -> Snapshot: ...
 
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+class Store(Protocol):
+    """Versioned weights of every policy (`pbt.snapshots.SnapshotStore`)."""
+
+    def put(self, snapshot: Snapshot) -> int:
+        """Keep `snapshot` unless a newer version is held; the version held."""
+        ...
+
+    def newer_than(self, held: dict[int, int], policy_ids: Iterable[int] | None = None
+                   ) -> dict[int, Snapshot]:
+        """The snapshots newer than `held[policy_id]` (missing ids count as -1)."""
+        ...
 
 
 # --------------------------------------------------------------------------
@@ -369,6 +495,34 @@ def destinations(policy_ids: tuple[int, int], kind: EpisodeKind) -> list[tuple[i
     if kind == "sp":
         return [(policy_ids[0], "sp")]
     return [(policy_ids[0], "xp"), (policy_ids[1], "xp")]
+
+
+def route(episodes: Sequence[Episode]) -> dict[tuple[int, EpisodeKind], list[Episode]]:
+    """Episodes grouped by the buffer (policy id, kind) they go to (`destinations`), each group
+    in the order the episodes were given. An XP episode is in two groups (the same object)."""
+    out: dict[tuple[int, EpisodeKind], list[Episode]] = {}
+    for ep in episodes:
+        for dest in destinations(ep.policy_ids, ep.kind):
+            out.setdefault(dest, []).append(ep)
+    return out
+
+
+def route_counts(policy_ids: np.ndarray, is_xp: np.ndarray) -> dict[tuple[int, EpisodeKind], int]:
+    """How many episodes each buffer receives, from packed rows (`RolloutStats`): `route`
+    without the episodes. policy_ids [E, 2] int64 (seat 0, seat 1), is_xp [E] bool.
+
+    Applies `destinations` once per distinct (seats, kind) row, not once per game: a call
+    of a small variant finishes thousands of games."""
+    out: dict[tuple[int, EpisodeKind], int] = {}
+    if len(is_xp) == 0:
+        return out
+    rows = np.concatenate([np.asarray(policy_ids, np.int64).reshape(-1, 2),
+                           np.asarray(is_xp, np.int64).reshape(-1, 1)], axis=1)  # [E, 3]
+    for (a, b, xp), n in zip(*np.unique(rows, axis=0, return_counts=True), strict=True):
+        kind: EpisodeKind = "xp" if xp else "sp"
+        for dest in destinations((int(a), int(b)), kind):
+            out[dest] = out.get(dest, 0) + int(n)
+    return out
 
 
 @dataclass

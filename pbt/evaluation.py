@@ -1,9 +1,11 @@
 """Evaluation games: greedy play of fixed pairings on fixed seeds, Ray-free.
 
-Evaluation uses the training code paths (the batched env and
-`RolloutWorker`'s acting) with greedy moves and true colours (Other-Play
-permutations are a training device, not part of the game; the hidden last
-action is a game variant and stays as configured).
+Evaluation uses the training code paths (the batched env and the acting of
+`pbt.policies.BatchedPolicies`, which the rollout worker also plays with) with
+greedy moves, fixed seats and true colours (Other-Play permutations are a
+training device, not part of the game; the hidden last action is a game
+variant and stays as configured). `Evaluator` plays; it records moves and
+scores, not episodes.
 
 Policies of one call may have different network sizes (`play_pairs`'s
 ``net_cfgs``): agents trained by different runs of one method meet in
@@ -19,10 +21,12 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 
-from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, State
+from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet
 from envs.factory import EnvConfig, make_vec_env
+from envs.vec_env import VecEnv
+from pbt.analysis import eval_figures
 from pbt.core import policy_name
-from pbt.rollout import RolloutWorker
+from pbt.policies import BatchedPolicies, acting_device
 
 MAX_SEED = 2**32 - 1
 """Largest evaluation seed (the smallest is 0, as for every env seed). Chunk k of a pairing
@@ -35,11 +39,17 @@ class PairResult:
     """Games of one ordered pairing: `seats[0]` plays seat 0, `seats[1]` seat 1."""
 
     seats: tuple[int, int]
-    scores: np.ndarray    # [G] int
-    lengths: np.ndarray   # [G] int
-    moves: np.ndarray     # [G, T_max] int16 acting seat's move per step, -1 after the end
+    """(policy id in seat 0, policy id in seat 1)."""
+    scores: np.ndarray
+    """[G] int final score of each game."""
+    lengths: np.ndarray
+    """[G] int moves per game."""
+    moves: np.ndarray
+    """[G, T_max] int16 acting seat's move per step, -1 after the end."""
     max_score: int
-    bombed: np.ndarray | None = None  # [G] bool: game ended by losing the last life token
+    """The variant's perfect score."""
+    bombed: np.ndarray | None = None
+    """[G] bool: the game ended by losing the last life token (None: not recorded)."""
 
     @property
     def mean(self) -> float:
@@ -67,57 +77,92 @@ class PairResult:
         return float(self.bombed.mean())
 
 
-class PaddedStateNet:
-    """A `RecurrentQNet` acting inside an LSTM state padded to a larger [L, B, H].
+@dataclass
+class GameRecords:
+    """One game per slot of an `Evaluator.play` call."""
 
-    A `RolloutWorker` keeps one state tensor for all its slots, shaped by its
-    first network; policies with smaller LSTMs read and write the leading
-    ``[:lstm_layers, :, :lstm_hidden]`` block of it and leave the rest at 0.
+    scores: np.ndarray
+    """[N] int64 final scores."""
+    lengths: np.ndarray
+    """[N] int64 moves per game."""
+    moves: np.ndarray
+    """[N, T_max] int16 acting seat's move per step (own colour frame), -1 after the end."""
+    bombed: np.ndarray
+    """[N] bool: the game ended by losing the last life token."""
+
+
+class Evaluator:
+    """Greedy games of fixed seat pairings between policies of given weights.
+
+    `weights[pid]` is a network state_dict; its network has the sizes `net_cfgs[pid]`. The
+    networks are built and loaded once; each `play` deals its own games. `env_cfg` is used
+    as given (`play_pairs` turns Other-Play off).
     """
 
-    def __init__(self, net: RecurrentQNet, layers: int, hidden: int):
-        if net.cfg.lstm_layers > layers or net.cfg.lstm_hidden > hidden:
-            raise ValueError(f"PaddedStateNet: network LSTM [{net.cfg.lstm_layers}, {net.cfg.lstm_hidden}] "
-                             f"does not fit the padded state [{layers}, {hidden}]")
-        self.net, self.layers, self.hidden = net, layers, hidden
+    def __init__(self, env_cfg: EnvConfig, net_cfgs: Mapping[int, NetworkConfig], weights: Mapping[int, Any],
+                 device: str | torch.device = "cpu"):
+        missing = sorted(set(weights) - set(net_cfgs))
+        if missing:
+            raise ValueError(f"Evaluator: no network config for policies {missing}")
+        self.env_cfg = env_cfg
+        self.device = acting_device(device)
+        self.greedy = ExplorationConfig(mode="greedy")
+        probe = make_vec_env(env_cfg, 1, seed=0)
+        dims = (probe.obs_dim, probe.num_actions, probe.hand_size)
+        self.max_score = int(probe.max_score)
+        probe.close()
+        self.nets: dict[int, RecurrentQNet] = {}
+        for pid in sorted(weights):
+            net = RecurrentQNet(*dims, net_cfgs[pid])
+            net.load_state_dict(weights[pid])
+            self.nets[pid] = net.to(self.device).eval()
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> Any:
-        return self.net.load_state_dict(state)
+    def play(self, seats: tuple[int, int], num_games: int, seed: int, max_moves: int = 500) -> GameRecords:
+        """Exactly one game in each of `num_games` slots of an env seeded `seed`, `seats[s]`
+        in seat s of every game (never swapped).
 
-    def initial_state(self, batch_size: int) -> State:
-        z = self.net.adv.weight.new_zeros((self.layers, batch_size, self.hidden))
-        return z, z.clone()
+        A slot whose game ended keeps playing new games (ignored), so every step acts on the
+        same batch. A game still running after `max_moves` raises (a policy stuck in a loop
+        is a bug)."""
+        unknown = sorted(set(seats) - set(self.nets))
+        if unknown:
+            raise ValueError(f"Evaluator.play: seats name policies {unknown}; it holds {sorted(self.nets)}")
+        n = int(num_games)
+        env = make_vec_env(self.env_cfg, n, seed=seed)
+        try:
+            # the torch generator is never drawn from: greedy moves are not sampled
+            policies = BatchedPolicies({pid: self.nets[pid] for pid in sorted(set(seats))}, 2 * n,
+                                       self.greedy, seed, self.device)
+            policies.assign(slice(None), np.tile(np.asarray(seats, np.int64), n))  # slot 2g + s: seats[s]
+            return self._play(env, policies, n, max_moves)
+        finally:
+            env.close()
 
-    def step(self, obs: torch.Tensor, legal: torch.Tensor, state: State) -> tuple[torch.Tensor, State]:
-        """obs [B, D], legal [B, A], state each [layers, B, hidden] -> q [B, A], padded state."""
-        L, H = self.net.cfg.lstm_layers, self.net.cfg.lstm_hidden
-        h, c = state
-        q, (h1, c1) = self.net.step(obs, legal, (h[:L, :, :H].contiguous(), c[:L, :, :H].contiguous()))
-        h_out, c_out = torch.zeros_like(h), torch.zeros_like(c)
-        h_out[:L, :, :H] = h1
-        c_out[:L, :, :H] = c1
-        return q, (h_out, c_out)
-
-
-def _worker_for(env_cfg: EnvConfig, net_cfgs: Mapping[int, NetworkConfig], weights: Mapping[int, Any],
-                ids: Sequence[int], n: int, seed: int, device: str | torch.device = "cpu") -> RolloutWorker:
-    """A greedy evaluation worker holding `ids`' networks, each of its own size, on `device`."""
-    cfgs = [net_cfgs[pid] for pid in ids]
-    worker = RolloutWorker(-1, env_cfg, cfgs[0], ExplorationConfig(mode="greedy"), ids, n, seed=seed,
-                           record=False, device=device)
-    if any(c != cfgs[0] for c in cfgs[1:]):
-        layers = max(c.lstm_layers for c in cfgs)
-        hidden = max(c.lstm_hidden for c in cfgs)
-        env = worker.env
-        for pid, cfg in zip(ids, cfgs, strict=True):
-            net = RecurrentQNet(env.obs_dim, env.num_actions, env.hand_size, cfg) if cfg != cfgs[0] \
-                else worker.nets[pid]
-            worker.nets[pid] = PaddedStateNet(net.to(worker.device).eval(), layers, hidden)  # type: ignore[assignment]
-        worker.h, worker.c = worker.nets[ids[0]].initial_state(2 * n)  # [L_max, 2N, H_max]
-    for pid in ids:
-        worker.nets[pid].load_state_dict(weights[pid])
-        worker.versions[pid] = 0
-    return worker
+    @staticmethod
+    def _play(env: VecEnv, policies: BatchedPolicies, n: int, max_moves: int) -> GameRecords:
+        rows = np.arange(n)
+        scores = np.zeros(n, np.int64)
+        bombed = np.zeros(n, bool)
+        lengths = np.zeros(n, np.int64)
+        moves = np.full((n, max_moves), -1, np.int16)
+        running = np.ones(n, bool)
+        out = env.reset()
+        for step in range(max_moves):
+            actions, _ = policies.act(out.obs, out.legal)
+            actions = actions.reshape(n, 2)
+            taken = actions[rows, out.acting.astype(np.int64)]
+            moves[running, step] = taken[running]
+            out = env.step(actions)
+            ended = out.done & running
+            scores[ended] = out.score[ended]
+            bombed[ended] = out.bombed[ended]
+            lengths[ended] = step + 1
+            running &= ~out.done
+            policies.reset(np.repeat(out.done, 2))  # a slot's next game starts from a fresh LSTM
+            if not running.any():
+                return GameRecords(scores, lengths, moves[:, : int(lengths.max())], bombed)
+        raise RuntimeError(f"Evaluator.play: {int(running.sum())} games still running after "
+                           f"{max_moves} moves")
 
 
 def play_pairs(env_cfg: EnvConfig, net_cfg: NetworkConfig, weights: Mapping[int, Any],
@@ -145,29 +190,27 @@ def play_pairs(env_cfg: EnvConfig, net_cfg: NetworkConfig, weights: Mapping[int,
                          f"(it holds {sorted(weights)})")
     env_cfg = dataclasses.replace(env_cfg, other_play=False)
     cfgs = {pid: (net_cfgs or {}).get(pid, net_cfg) for pid in weights}
+    played = sorted({p for pair in pairs for p in pair})
+    evaluator = Evaluator(env_cfg, cfgs, {pid: weights[pid] for pid in played}, device)
     results: dict[tuple[int, int], PairResult] = {}
     done_games, total = 0, games * len(pairs)
     for pair in pairs:
         pair = (int(pair[0]), int(pair[1]))
-        ids = sorted(set(pair))
         scores, lengths, moves, bombed = [], [], [], []
         for k, start in enumerate(range(0, games, batch)):
             n = min(batch, games - start)
-            worker = _worker_for(env_cfg, cfgs, weights, ids, n, seed * 1000 + k, device)
-            games_ = worker.play_one_game_per_slot(pair)
+            games_ = evaluator.play(pair, n, seed * 1000 + k)
             scores.append(games_.scores)
             lengths.append(games_.lengths)
             moves.append(games_.moves)
             bombed.append(games_.bombed)
-            max_score = worker.env.max_score
-            worker.env.close()
             done_games += n
             if progress is not None:
                 progress(done_games, total)
         width = max(m.shape[1] for m in moves)
         moves = [np.pad(m, ((0, 0), (0, width - m.shape[1])), constant_values=-1) for m in moves]
         results[pair] = PairResult(pair, np.concatenate(scores), np.concatenate(lengths),
-                                   np.concatenate(moves), max_score, np.concatenate(bombed))
+                                   np.concatenate(moves), evaluator.max_score, np.concatenate(bombed))
     return results
 
 
@@ -212,8 +255,6 @@ def evaluation_report(env_cfg: EnvConfig, net_cfg: NetworkConfig, weights: Mappi
                       device: str | torch.device = "cpu") -> tuple[dict[str, float], dict[str, bytes]]:
     """A training run's periodic evaluation: scalars (`summarize`) and, if `figures`, the XP
     matrix and conditional action matrices as PNG bytes by TensorBoard tag; played on `device`."""
-    from pbt.analysis import eval_figures
-
     results = play_pairs(env_cfg, net_cfg, weights, population_pairs(n_members, br), games, seed,
                          device=device)
     images: dict[str, bytes] = {}

@@ -91,9 +91,13 @@ class RunMetrics:
         self.n = n_members
         self.policy_ids = policy_ids
         self.br = br
-        self.sp_scores = {p: collections.deque(maxlen=window) for p in policy_ids}
-        self.xp_scores = {i: collections.deque(maxlen=window) for i in range(n_members)}
-        self.lengths = {p: collections.deque(maxlen=window) for p in policy_ids}
+        # the last `window` games' scores and lengths (moves), per policy / member
+        self.sp_scores: dict[int, collections.deque[int]] = {
+            p: collections.deque(maxlen=window) for p in policy_ids}
+        self.xp_scores: dict[int, collections.deque[int]] = {
+            i: collections.deque(maxlen=window) for i in range(n_members)}
+        self.lengths: dict[int, collections.deque[int]] = {
+            p: collections.deque(maxlen=window) for p in policy_ids}
         self.extras: dict[int, dict[str, float]] = {p: {} for p in policy_ids}
         self.replay: dict[int, dict[str, int]] = {p: {} for p in policy_ids}
         self.worker_versions: dict[int, dict[int, int]] = {}  # worker -> policy -> version
@@ -105,28 +109,28 @@ class RunMetrics:
         self.perf: dict[str, float] = {}
         """perf/* rates of the latest TensorBoard tick; {} when it could not measure one."""
 
-    def name(self, pid: int) -> str:
-        return policy_name(pid, self.n)
+    def name(self, policy_id: int) -> str:
+        return policy_name(policy_id, self.n)
 
     def on_rollout(self, stats: RolloutStats) -> None:
         ids, xp = stats.policy_ids, stats.is_xp
-        for pid in self.policy_ids:
-            sp = ~xp & (ids[:, 0] == pid)
-            self.sp_scores[pid].extend(stats.score[sp].tolist())
-            self.lengths[pid].extend(stats.length[sp].tolist())
+        for policy_id in self.policy_ids:
+            sp = ~xp & (ids[:, 0] == policy_id)
+            self.sp_scores[policy_id].extend(stats.score[sp].tolist())
+            self.lengths[policy_id].extend(stats.length[sp].tolist())
         if self.br is not None and xp.any():
             member = np.where(ids[:, 0] == self.br, ids[:, 1], ids[:, 0])
             for i in range(self.n):
                 self.xp_scores[i].extend(stats.score[xp & (member == i)].tolist())
         self.worker_versions[stats.worker] = dict(stats.snapshot_versions)
 
-    def on_update(self, pid: int, extras: Mapping[str, Any]) -> None:
+    def on_update(self, policy_id: int, extras: Mapping[str, Any]) -> None:
         for k, v in extras.items():
             if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool):
-                self.extras[pid][k] = float(v)
+                self.extras[policy_id][k] = float(v)
 
-    def on_replay(self, pid: int, counts: Mapping[str, int]) -> None:
-        self.replay[pid] = dict(counts)
+    def on_replay(self, policy_id: int, counts: Mapping[str, int]) -> None:
+        self.replay[policy_id] = dict(counts)
 
     def start_session(self, coord: Coordinator, now: float | None = None) -> None:
         """Measure rates from here: `coord`'s counters now (restored ones after a resume)."""
@@ -154,22 +158,22 @@ class RunMetrics:
 
     def scalars(self, coord: Coordinator) -> dict[str, float]:
         out: dict[str, float] = {}
-        for pid in self.policy_ids:
-            p = self.name(pid)
-            if self.sp_scores[pid]:
-                out[f"score/sp/{p}"] = float(np.mean(self.sp_scores[pid]))
-                out[f"episode/length/{p}"] = float(np.mean(self.lengths[pid]))
-            for k, v in self.extras[pid].items():
+        for policy_id in self.policy_ids:
+            p = self.name(policy_id)
+            if self.sp_scores[policy_id]:
+                out[f"score/sp/{p}"] = float(np.mean(self.sp_scores[policy_id]))
+                out[f"episode/length/{p}"] = float(np.mean(self.lengths[policy_id]))
+            for k, v in self.extras[policy_id].items():
                 out[f"{_NAMED[k]}/{p}" if k in _NAMED else f"learner/{k}/{p}"] = v
             for k in ("sp_size", "xp_size"):
-                if k in self.replay[pid]:
-                    out[f"replay/{k}/{p}"] = float(self.replay[pid][k])
-            out[f"snapshot/version/{p}"] = float(max(coord.published.get(pid, -1), 0))
-            held = [v[pid] for v in self.worker_versions.values() if pid in v]
+                if k in self.replay[policy_id]:
+                    out[f"replay/{k}/{p}"] = float(self.replay[policy_id][k])
+            out[f"snapshot/version/{p}"] = float(max(coord.published.get(policy_id, -1), 0))
+            held = [v[policy_id] for v in self.worker_versions.values() if policy_id in v]
             if held:  # the stalest worker's lag behind the latest published snapshot
                 out[f"snapshot/worker_staleness/{p}"] = float(
-                    max(coord.published.get(pid, 0), 0) - min(held))
-            out[f"progress/updates/{p}"] = float(coord.updates.get(pid, 0))
+                    max(coord.published.get(policy_id, 0), 0) - min(held))
+            out[f"progress/updates/{p}"] = float(coord.updates.get(policy_id, 0))
         for i in range(self.n):
             if self.xp_scores[i]:
                 out[f"score/xp/{self.name(i)}"] = float(np.mean(self.xp_scores[i]))

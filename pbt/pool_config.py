@@ -7,8 +7,8 @@ key with its type, default and meaning.
 
 from __future__ import annotations
 
-from dataclasses import MISSING, dataclass, field, fields
-from typing import Literal, Optional
+from dataclasses import MISSING, Field, dataclass, field, fields
+from typing import Any, Literal, Optional
 
 from agents.learner import LearnerConfig
 from agents.r2d2 import ExplorationConfig, NetworkConfig
@@ -214,8 +214,15 @@ def config_defaults() -> dict:
     """The default config as plain data: what a key missing from an older checkpoint's
     stored config means (`pbt.checkpoint.open_checkpoint`'s ``defaults``). Field by field:
     the defaults taken together need not pass PoolConfig's cross-field checks."""
-    return {f.name: to_dict(f.default_factory() if f.default is MISSING else f.default)  # type: ignore[misc]
-            for f in fields(PoolConfig)}
+    return {f.name: to_dict(_field_default(f)) for f in fields(PoolConfig)}
+
+
+def _field_default(f: Field) -> Any:
+    if f.default is not MISSING:
+        return f.default
+    if f.default_factory is not MISSING:
+        return f.default_factory()
+    raise TypeError(f"config_defaults: PoolConfig.{f.name} has no default")
 
 
 # Keys that may change between a checkpoint and its resume: they affect how long and how

@@ -61,6 +61,7 @@ import torch
 
 from envs.hanabi import _rank_counts
 from pbt.config import ConfigError
+from pbt.core import STEP_SPECS
 from pbt.pool_config import PoolConfig
 
 
@@ -217,8 +218,9 @@ def variant_dims(cfg: PoolConfig) -> Dims:
 
 def stored_step_bytes(d: Dims) -> int:
     """Bytes of one step of a replay episode: both seats, observations bit-packed
-    (`replay.prioritized._EPISODE_ARRAYS`)."""
-    return (2 * math.ceil(d.obs_dim / 8) + 2 * d.num_actions + 2 * 2 + 1 + 4 + 2 * d.hand_size * 2 + 4)
+    (`pbt.core.STEP_SPECS`, stored as `replay.prioritized` keeps them)."""
+    sizes = {"T": 1, "D": math.ceil(d.obs_dim / 8), "A": d.num_actions, "H": d.hand_size}
+    return sum(math.prod(f.shape(sizes)) * f.dtype.itemsize for f in STEP_SPECS)
 
 
 def unpacked_step_bytes(d: Dims) -> int:

@@ -8,44 +8,53 @@ Placement (one process each)::
     RolloutActor x W     a batched env + every policy's network; pushes episodes to replays
     LoggerActor          the run's single TensorBoard writer
 
-The driver (`RayRunner`, in the process that runs `launch/hanabi_pool.py`)
-holds the `Coordinator`: it keeps one rollout call in flight per worker and
-one update call per learner that the flow control allows, and handles
-results as they arrive (`ray.wait`). Every call has a timeout; a dead or hung
-actor is reported by name and rebuilt (workers by Ray itself, up to
-`ray.worker_max_restarts`; learners and replays from the last checkpoint),
-so the run never waits silently on a dead actor.
+The actors are thin: `LearnerActor` wraps the same `pbt.trainer.PolicyTrainer` the serial
+runtime uses (with proxies that forward its `Replay` and `Store` calls to the actors), and
+`RolloutActor` the same `RolloutWorker`, routing its episodes with `pbt.core.route`.
+
+The driver (`RayRunner`, in the process that runs `launch/hanabi_pool.py`) places the actors
+and schedules their calls: it keeps `flow.max_inflight_rollouts` rollout calls in flight per
+worker and asks each learner for as many updates as the `Coordinator` allows
+(`updates_allowed` / `reserve`, then `settle` or `cancel`), handling results as they arrive
+(`ray.wait`). It decides nothing about flow itself. Every call has a timeout; a dead or hung
+actor is reported by name and rebuilt by `pbt.supervisor.Supervisor` (workers by Ray itself,
+up to `ray.worker_max_restarts`; learners and replays from the last checkpoint), so the run
+never waits silently on a dead actor.
+
+Ids: a *policy id* (0..n-1 members, n the BR) names a learner, a replay and a policy; a
+*process id* (`process_id()` of an actor, the OS process id) names the process an actor runs in.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 import os
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import ray
 import torch
-from ray.exceptions import (
-    ActorDiedError,
-    ActorUnavailableError,
-    GetTimeoutError,
-    RayActorError,
-    RayTaskError,
-)
+from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 
-from pbt.builder import EnvDims, PolicyBuffers, make_buffers, make_learner, make_worker, sample_key
-from pbt.core import Episode, EpisodeBatch, Match, RolloutStats, Snapshot, destinations, policy_name
+from pbt.builder import EnvDims, PolicyBuffers, SampleKey, make_buffers, make_learner, make_worker
+from pbt.core import Batch, EpisodeBatch, Match, RolloutStats, Snapshot, policy_name, route
 from pbt.evaluation import evaluation_report
 from pbt.placement import FIX, Demand, PlacementError
 from pbt.pool_config import PoolConfig
-from pbt.runner import RunnerBase, StopOnInterrupt
+from pbt.runner import RunnerBase, RunSummary, StopOnInterrupt
 from pbt.snapshots import SnapshotStore
+from pbt.supervisor import Call, Supervisor
 from pbt.tb_logger import TBLogger
+from pbt.trainer import PolicyTrainer, TrainResult
+
+
+def _actor_class(cls: type) -> Any:
+    """`cls` as Ray made it (`.remote`, `.options`): mypy skips ray (mypy.ini), so it sees
+    the class a @ray.remote decorator returns as the plain class."""
+    return cls
 
 
 def _set_threads(n: int) -> None:
@@ -112,18 +121,19 @@ class ReplayActor:
         self.buffers.add_batch(batch)
         return self.buffers.counts()
 
-    def sample(self):
+    def sample(self) -> tuple[Batch, Batch | None] | None:
         """(SP batch, XP batch or None), or None while a buffer holds fewer episodes than a
         batch (a rebuilt or restored replay that the coordinator's counts run ahead of)."""
         return self.buffers.sample() if self.buffers.can_sample() else None
 
-    def update_priorities(self, sp, sp_prio, xp, xp_prio) -> None:
+    def update_priorities(self, sp: SampleKey, sp_prio, xp: SampleKey | None, xp_prio) -> None:
         self.buffers.update_priorities(sp, sp_prio, xp, xp_prio)
 
     def counts(self) -> dict[str, int]:
         return self.buffers.counts()
 
-    def pid(self) -> int:
+    def process_id(self) -> int:
+        """The OS process id of this actor (liveness pings; tests kill it by this)."""
         return os.getpid()
 
     def episodes_by_worker(self) -> dict[int, int]:
@@ -139,67 +149,67 @@ class ReplayActor:
         self.buffers.load_state_dict(state)
 
 
+class _ReplayProxy:
+    """`core.Replay` over a `ReplayActor` handle, for a trainer inside a learner actor."""
+
+    def __init__(self, handle: Any):
+        self.handle = handle
+
+    def sample(self) -> tuple[Batch, Batch | None] | None:
+        return ray.get(self.handle.sample.remote())
+
+    def update_priorities(self, sp: SampleKey, sp_prio, xp: SampleKey | None, xp_prio) -> None:
+        # not waited for: the next sample may still see the old priorities, which costs less
+        # than a round trip per update
+        self.handle.update_priorities.remote(sp, sp_prio, xp, xp_prio)
+
+
+class _StoreProxy:
+    """`core.Store` over a `SnapshotStoreActor` handle, for a trainer inside a learner actor."""
+
+    def __init__(self, handle: Any):
+        self.handle = handle
+
+    def put(self, snapshot: Snapshot) -> int:
+        return ray.get(self.handle.put.remote(snapshot))
+
+    def newer_than(self, held: dict[int, int], policy_ids: Iterable[int] | None = None
+                   ) -> dict[int, Snapshot]:
+        ids = None if policy_ids is None else list(policy_ids)
+        return ray.get(self.handle.newer_than.remote(held, ids))
+
+
 @ray.remote
 class LearnerActor:
-    """An `R2D2Learner` that samples from its own `ReplayActor` and publishes to the store."""
+    """A `PolicyTrainer` that samples from its own `ReplayActor` and publishes to the store."""
 
     def __init__(self, cfg: PoolConfig, policy_id: int, dims: EnvDims, replay, store):
         _set_threads(cfg.ray.learner_torch_threads)
-        self.cfg, self.pid = cfg, policy_id
+        self.policy_id = policy_id
         self.learner = make_learner(cfg, policy_id, dims)
-        self.replay, self.store = replay, store
-        self.members: dict[int, Snapshot] = {}
-        self.needs_members = self.learner.trajedi_on or (
-            policy_id < cfg.population.n_members and cfg.learner.trajedi.monitor)
-        # published version = updates + offset: a learner rebuilt from a checkpoint is behind
-        # the versions its dead predecessor published, and versions must keep increasing (the
-        # store, the workers and the peers' caches key on them; staleness subtracts them)
-        self.version_offset = 0
+        self.trainer = PolicyTrainer.of(cfg, self.learner, _ReplayProxy(replay), _StoreProxy(store))
 
     def num_updates(self) -> int:
         return self.learner.num_updates
 
     def set_replay(self, replay) -> None:
-        self.replay = replay
+        """Sample from `replay` from now on (a rebuilt replay actor)."""
+        self.trainer.replay = _ReplayProxy(replay)
 
-    def pid(self) -> int:
+    def process_id(self) -> int:
+        """The OS process id of this actor (liveness pings; tests kill it by this)."""
         return os.getpid()
 
     def set_version_floor(self, version: int) -> None:
         """Publish versions >= `version` from now on."""
-        self.version_offset = max(0, int(version) - self.learner.num_updates)
-
-    def _snapshot(self) -> Snapshot:
-        snap = self.learner.snapshot()
-        return dataclasses.replace(snap, version=snap.version + self.version_offset)
+        self.trainer.set_version_floor(version)
 
     def publish(self) -> int:
-        return ray.get(self.store.put.remote(self._snapshot()))
+        return self.trainer.publish()
 
-    def train(self, num_updates: int) -> dict[str, Any]:
-        """Run up to `num_updates` updates; returns the last extras and the counts."""
-        extras: dict[str, Any] = {}
-        sampled = 0
-        published = -1
-        t0 = time.perf_counter()
-        for _ in range(num_updates):
-            batches = ray.get(self.replay.sample.remote())
-            if batches is None:  # not enough episodes stored yet; the driver asks again later
-                break
-            sp, xp = batches
-            if self.needs_members:
-                held = {p: s.version for p, s in self.members.items()}
-                self.members.update(ray.get(self.store.newer_than.remote(
-                    held, list(range(self.cfg.population.n_members)))))
-            extras = self.learner.update(sp, xp, list(self.members.values()))
-            self.replay.update_priorities.remote(sample_key(sp), extras.pop("sp_priorities"),
-                                                 sample_key(xp), extras.pop("xp_priorities", None))
-            sampled += len(sp.indices) + (len(xp.indices) if xp is not None else 0)
-            if self.learner.num_updates % self.cfg.flow.publish_every == 0:
-                published = ray.get(self.store.put.remote(self._snapshot()))
-        scalars = {k: v for k, v in extras.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        return {"num_updates": self.learner.num_updates, "sampled": sampled, "published": published,
-                "extras": scalars, "seconds": time.perf_counter() - t0}
+    def train(self, num_updates: int) -> TrainResult:
+        """Run up to `num_updates` updates (fewer when the replay runs short)."""
+        return self.trainer.train(num_updates)
 
     def state_dict(self) -> dict[str, Any]:
         return self.learner.state_dict()
@@ -225,7 +235,8 @@ class RolloutActor:
         # inserts of the previous call, still in flight, and its stats (reported once they land)
         self._pending: tuple[list[Any], RolloutStats] | None = None
 
-    def pid(self) -> int:
+    def process_id(self) -> int:
+        """The OS process id of this actor (restart waits; tests kill it by this)."""
         return os.getpid()
 
     def node(self) -> str:
@@ -247,11 +258,8 @@ class RolloutActor:
         newer = ray.get(self.store.newer_than.remote(self.worker.versions))
         self.worker.set_snapshots(newer)
         episodes, stats = self.worker.run(num_steps)
-        by_dest: dict[tuple[int, str], list[Episode]] = {}
-        for ep in episodes:
-            for p, kind in destinations(ep.policy_ids, ep.kind):
-                by_dest.setdefault((p, kind), []).append(ep)
-        refs = [self.replays[p].add_batch.remote(EpisodeBatch.pack(eps)) for (p, _), eps in by_dest.items()]
+        refs = [self.replays[p].add_batch.remote(EpisodeBatch.pack(group))
+                for (p, _), group in route(episodes).items()]
         self._pending = (refs, stats)
         return confirmed
 
@@ -282,22 +290,14 @@ def _remote_eval(cfg: PoolConfig, weights: dict[int, Any]):
 # ------------------------------------------------------------------ driver
 
 
-@dataclasses.dataclass
-class _Call:
-    role: str          # "worker" | "learner" | "eval"
-    index: int         # worker id or policy id
-    started: float
-    asked: int = 0     # updates asked of a learner
-
-
 class RayRunner(RunnerBase):
-    """Asynchronous driver over Ray actors; see the module docstring."""
+    """Asynchronous driver over Ray actors: placement, scheduling and the main loop (see the
+    module docstring); fault recovery is its `supervisor`'s."""
 
     def __init__(self, cfg: PoolConfig, logdir: str | Path, resume: str | Path | None = None,
                  log: Callable[[str], None] | None = None, address: str | None = None):
         super().__init__(cfg, logdir, resume, log)
         self._started_ray = False
-        self._replays_rebuilt_at = -math.inf  # when a replay actor was last rebuilt (monotonic)
         address = address or cfg.ray.address
         self.demand = Demand.of(cfg)
         if not ray.is_initialized():
@@ -326,24 +326,32 @@ class RayRunner(RunnerBase):
             self._started_ray = True
         self._check_fits()
         self._cfg_ref = ray.put(cfg)  # shared by the evaluation tasks
-        self.store = SnapshotStoreActor.remote()
-        self.logger = LoggerActor.remote(str(self.logdir / "tb"))
-        self.replays = {pid: self._new_replay(pid) for pid in self.policy_ids}
-        self.learners = {pid: self._new_learner(pid) for pid in self.policy_ids}
+        self.store = _actor_class(SnapshotStoreActor).remote()
+        self.logger = _actor_class(LoggerActor).remote(str(self.logdir / "tb"))
+        self.replays = {p: self._new_replay(p) for p in self.policy_ids}
+        self.learners = {p: self._new_learner(p) for p in self.policy_ids}
         self.workers = {w: self._new_worker(w) for w in range(cfg.rollout.num_workers)}
+        self.supervisor = Supervisor(self)
         self._wait_placed()
         ray.get([lrn.publish.remote() for lrn in self.learners.values()], timeout=cfg.ray.call_timeout_s)
-        self.worker_pids: dict[int, int] = {}
-        self.inflight: dict[Any, _Call] = {}
+        self.inflight: dict[Any, Call] = {}
         if self.resume_from is not None:
             self.restore(self.resume_from)
-        for pid, v in ray.get(self.store.versions.remote(), timeout=cfg.ray.call_timeout_s).items():
-            self.coord.record_publish(pid, v)
+        for p, v in ray.get(self.store.versions.remote(), timeout=cfg.ray.call_timeout_s).items():
+            self.coord.record_publish(p, v)
         self.matches = self.coord.matches()
-        self.replay_rebuilds = 0
-        self.learner_rebuilds = 0
         # called once per loop iteration with the runner (tests inject faults through this)
         self.on_tick: list[Callable[[RayRunner], None]] = []
+
+    @property
+    def learner_rebuilds(self) -> int:
+        """Learner actors rebuilt in this session."""
+        return self.supervisor.learner_rebuilds
+
+    @property
+    def replay_rebuilds(self) -> int:
+        """Replay actors rebuilt in this session."""
+        return self.supervisor.replay_rebuilds
 
     def _check_fits(self) -> None:
         """Stop at once (PlacementError) when the cluster can never hold the run, unless
@@ -364,7 +372,7 @@ class RayRunner(RunnerBase):
         """Every actor answers within ray.call_timeout_s, or the run stops and says which."""
         actors = {f"rollout worker {w}": a for w, a in self.workers.items()}
         actors.update({f"learner {policy_name(p, self.n)}": a for p, a in self.learners.items()})
-        refs = {a.pid.remote(): name for name, a in actors.items()}
+        refs = {a.process_id.remote(): name for name, a in actors.items()}
         ready, pending = ray.wait(list(refs), num_returns=len(refs), timeout=self.cfg.ray.call_timeout_s)
         if pending:
             # the message needs Ray, which shutdown() may stop
@@ -381,12 +389,12 @@ class RayRunner(RunnerBase):
         ray.get(ready)
 
     # ----------------------------------------------------------- factories
-    def _new_replay(self, pid: int):
-        return ReplayActor.remote(self.cfg, pid)
+    def _new_replay(self, policy_id: int):
+        return _actor_class(ReplayActor).remote(self.cfg, policy_id)
 
-    def _new_learner(self, pid: int):
-        return LearnerActor.options(**Demand.of(self.cfg).learner_resources()).remote(
-            self.cfg, pid, self.dims, self.replays[pid], self.store)
+    def _new_learner(self, policy_id: int):
+        return _actor_class(LearnerActor).options(**Demand.of(self.cfg).learner_resources()).remote(
+            self.cfg, policy_id, self.dims, self.replays[policy_id], self.store)
 
     def _new_worker(self, w: int):
         r = self.cfg.ray
@@ -396,7 +404,7 @@ class RayRunner(RunnerBase):
             opts["scheduling_strategy"] = "SPREAD"
         # the config goes by value (small, inlined in the creation task): Ray re-runs the
         # constructor on restart, and an argument held only in the object store could be gone
-        return RolloutActor.options(**opts).remote(self.cfg, w, self.replays, self.store, self.resumes)
+        return _actor_class(RolloutActor).options(**opts).remote(self.cfg, w, self.replays, self.store, self.resumes)
 
     # --------------------------------------------------------------- hooks
     def learner_states(self) -> dict[int, dict[str, Any]]:
@@ -434,25 +442,6 @@ class RayRunner(RunnerBase):
             self.logger.image.remote(tag, step, png)
 
     # ---------------------------------------------------------- scheduling
-    def _updates_allowed(self, pid: int) -> int:
-        """How many updates learner `pid` may run in its next call (0: none now)."""
-        if not self.coord.may_update(pid):
-            return 0
-        spb, xpb = self.coord.batch_sizes(pid)
-        spi = self.cfg.flow.max_samples_per_insert
-        cap = 8  # updates per call: amortises the call overhead, keeps results flowing
-        if spi > 0:
-            inserted = (self.coord.inserted.get((pid, "sp"), 0) + self.coord.inserted.get((pid, "xp"), 0))
-            room = int((spi * inserted - self.coord.sampled[pid]) // (spb + xpb))
-            cap = min(cap, room)
-        if pid == self.br and self.cfg.flow.br_updates_per_member_update > 0:
-            slowest = min(self.coord.updates[i] for i in range(self.n))
-            asked = sum(c.asked for c in self.inflight.values() if c.role == "learner" and c.index == pid)
-            room = int(self.cfg.flow.br_updates_per_member_update * slowest + 1
-                       - self.coord.updates[pid] - asked)
-            cap = min(cap, room)
-        return max(cap, 0)
-
     def _busy(self, role: str, index: int) -> int:
         return sum(1 for c in self.inflight.values() if c.role == role and c.index == index)
 
@@ -462,205 +451,50 @@ class RayRunner(RunnerBase):
         for w, actor in self.workers.items():
             while rollouts and self._busy("worker", w) < self.cfg.flow.max_inflight_rollouts:
                 ref = actor.run.remote(self.cfg.rollout.steps_per_call, self.matches)
-                self.inflight[ref] = _Call("worker", w, now)
-        for pid, actor in self.learners.items():
-            if self._busy("learner", pid) >= self.cfg.flow.max_inflight_updates:
+                self.inflight[ref] = Call("worker", w, now)
+        for p, actor in self.learners.items():
+            if self._busy("learner", p) >= self.cfg.flow.max_inflight_updates:
                 continue
-            k = self._updates_allowed(pid)
+            k = self.coord.updates_allowed(p)
             if k > 0:
                 ref = actor.train.remote(k)
-                self.inflight[ref] = _Call("learner", pid, now, k)
-                # count the samples now, so a second call cannot overshoot the bound
-                spb, xpb = self.coord.batch_sizes(pid)
-                self.coord.sampled[pid] += k * (spb + xpb)
+                self.inflight[ref] = Call("learner", p, now, k)
+                self.coord.reserve(p, k)  # its samples count now: a second call cannot overshoot
 
-    def _handle(self, ref, call: _Call) -> None:
+    def _lost(self, call: Call) -> None:
+        """A call that will not return a result: release what it reserved."""
+        if call.role == "learner":
+            self.coord.cancel(call.index, call.asked)
+
+    def _handle(self, ref, call: Call) -> None:
         try:
             result = ray.get(ref)
         except (RayActorError, RayTaskError) as err:
-            # A call that failed because ANOTHER actor died (a replay it wrote to or sampled
-            # from) raises an error that is both a RayTaskError and an ActorDiedError; only
-            # a bare actor error means the called actor itself is gone.
-            if isinstance(err, RayTaskError):
-                if not isinstance(err, RayActorError) and not isinstance(err.cause, RayActorError):
-                    raise
-                self._dependency_died(call, err)
+            own = self.supervisor.own_death(err)  # re-raises an error that is no actor's death
+            self._lost(call)
+            if own:
+                self.supervisor.actor_died(call, err)
             else:
-                self._actor_died(call, err)
+                self.supervisor.dependency_died(call, err)
             return
         if call.role == "worker":
             stats: RolloutStats = result
             self.coord.record_rollout(stats)
             self.metrics.on_rollout(stats)
         elif call.role == "learner":
-            pid = call.index
-            spb, xpb = self.coord.batch_sizes(pid)
-            # replace the reserved samples by the ones actually drawn
-            self.coord.sampled[pid] += result["sampled"] - call.asked * (spb + xpb)
-            self.coord.updates[pid] = result["num_updates"]
-            if result["published"] >= 0:
-                self.coord.record_publish(pid, result["published"])
-            self.metrics.on_update(pid, result["extras"])
+            trained: TrainResult = result
+            self.coord.settle(call.index, call.asked, trained.num_updates, trained.sampled)
+            if trained.published is not None:
+                self.coord.record_publish(call.index, trained.published)
+            self.metrics.on_update(call.index, trained.extras)
         elif call.role == "eval":
             self.on_eval(*result)
 
-    def _dependency_died(self, call: _Call, err: Exception) -> None:
-        who = (f"rollout worker {call.index}" if call.role == "worker" else
-               f"learner {policy_name(call.index, self.n)}" if call.role == "learner" else "evaluation")
-        self.log(f"{who}: call failed because an actor it used died ({type(err).__name__})")
-        if call.role == "learner":
-            self._undo_samples(call)
-        if not self._rebuild_dead_replays() and call.started > self._replays_rebuilt_at:
-            # no replay is dead now, and none was rebuilt since the call went out
-            try:
-                ray.get(self.store.versions.remote(), timeout=self.cfg.ray.call_timeout_s)
-            except (RayActorError, GetTimeoutError) as store_err:
-                raise RuntimeError("the snapshot store actor died; it holds every policy's weights "
-                                   "and cannot be rebuilt mid-run: resume from the last checkpoint "
-                                   "(--resume)") from store_err
-            raise RuntimeError(f"{who}: a call failed on a dead actor, but the replays and the "
-                               f"snapshot store are alive: {err}") from err
-
-    def _undo_samples(self, call: _Call) -> None:
-        spb, xpb = self.coord.batch_sizes(call.index)
-        self.coord.sampled[call.index] -= call.asked * (spb + xpb)
-
-    def _actor_died(self, call: _Call, err: Exception) -> None:
-        if call.role == "worker":
-            self.worker_restarts += 1
-            self.log(f"rollout worker {call.index} died ({type(err).__name__}); Ray restarts it "
-                     f"(restart {self.worker_restarts}); its matches are re-assigned on the next call")
-            self._wait_restarted(call.index)
-        elif call.role == "learner":
-            self._undo_samples(call)
-            self._rebuild_learner(call.index, reason=f"{type(err).__name__}")
-        else:
-            self.log(f"evaluation task failed ({err}); skipped")
-
-    def _wait_restarted(self, w: int) -> None:
-        """Block until Ray has restarted worker `w` (or say clearly that it cannot)."""
-        deadline = time.monotonic() + self.cfg.ray.call_timeout_s
-        while True:
-            try:
-                ray.get(self.workers[w].pid.remote(), timeout=max(deadline - time.monotonic(), 1.0))
-                # a restarted actor re-ran its constructor with the replay handles of its
-                # creation; some may have been rebuilt since
-                ray.get(self.workers[w].set_replays.remote(self.replays), timeout=self.cfg.ray.call_timeout_s)
-                return
-            except ActorUnavailableError:  # still restarting
-                if time.monotonic() > deadline:
-                    break
-                time.sleep(0.5)
-            except (ActorDiedError, GetTimeoutError) as err:
-                raise RuntimeError(f"rollout worker {w} could not be restarted (ray.worker_max_restarts = "
-                                   f"{self.cfg.ray.worker_max_restarts}): {err}") from err
-        raise RuntimeError(f"rollout worker {w} still restarting after {self.cfg.ray.call_timeout_s:g} s")
-
-    def _checkpoint_reader(self):
-        from pbt.checkpoint import latest_checkpoint, open_checkpoint
-        from pbt.config import to_dict
-        from pbt.pool_config import RESUME_MAY_CHANGE, config_defaults
-
-        path = latest_checkpoint(self.ckpt_root)
-        if path is None:
-            return None
-        return open_checkpoint(path, expected_config=to_dict(self.cfg), ignore=RESUME_MAY_CHANGE,
-                               defaults=config_defaults())
-
-    def _rebuild_learner(self, pid: int, reason: str) -> None:
-        name = policy_name(pid, self.n)
-        self.learner_rebuilds += 1
-        try:
-            ray.kill(self.learners[pid], no_restart=True)
-        except Exception:  # noqa: BLE001 - already dead is fine
-            pass
-        self.learners[pid] = actor = self._new_learner(pid)
-        reader = self._checkpoint_reader()
-        if reader is not None:
-            ray.get(actor.load_state_dict.remote(reader.load_state(f"learner_{pid}")),
-                    timeout=self.cfg.ray.call_timeout_s)
-            src = f"checkpoint {reader.path.name}"
-        else:
-            src = "scratch (no checkpoint yet)"
-        self.coord.updates[pid] = ray.get(actor.num_updates.remote(), timeout=self.cfg.ray.call_timeout_s)
-        held = ray.get(self.store.versions.remote(), timeout=self.cfg.ray.call_timeout_s).get(pid, -1)
-        ray.get(actor.set_version_floor.remote(held + 1), timeout=self.cfg.ray.call_timeout_s)
-        self.coord.record_publish(pid, ray.get(actor.publish.remote(), timeout=self.cfg.ray.call_timeout_s))
-        self.log(f"learner {name} died ({reason}); rebuilt from {src} at update {self.coord.updates[pid]}")
-
-    def _dead(self, actors: dict[int, Any]) -> list[int]:
-        """Ids of the actors that do not answer a ping (all pinged at once, one timeout)."""
-        refs = {a.pid.remote(): pid for pid, a in actors.items()}
-        ready, pending = ray.wait(list(refs), num_returns=len(refs), timeout=self.cfg.ray.call_timeout_s)
-        dead = [refs[r] for r in pending]
-        for r in ready:
-            try:
-                ray.get(r)
-            except RayActorError:
-                dead.append(refs[r])
-        return sorted(dead)
-
-    def _rebuild_dead_replays(self) -> list[int]:
-        """Rebuild the replay actors that are dead (from the last checkpoint); their ids."""
-        dead = self._dead(self.replays)
-        for pid in dead:
-            self._rebuild_replay(pid)
-        return dead
-
-    def _rebuild_dead_learners(self) -> list[int]:
-        """Rebuild the learners that are dead, idle ones too (a BR waiting for staleness may
-        have died unseen), from the last checkpoint; their ids."""
-        dead = self._dead(self.learners)
-        for pid in dead:
-            self._rebuild_learner(pid, reason="found dead")
-        return dead
-
-    def _rebuild_replay(self, pid: int) -> None:
-        from replay.checkpoint import load_state
-
-        self.replay_rebuilds += 1
-        name = policy_name(pid, self.n)
-        try:
-            ray.kill(self.replays[pid], no_restart=True)
-        except Exception:  # noqa: BLE001 - already dead is fine
-            pass
-        self.replays[pid] = actor = self._new_replay(pid)
-        self._replays_rebuilt_at = time.monotonic()
-        reader = self._checkpoint_reader()
-        if reader is not None and reader.meta.get("replay_saved"):
-            ray.get(actor.load_state_dict.remote(load_state(reader.file(f"replay_{pid}.npz"))),
-                    timeout=self.cfg.ray.call_timeout_s)
-            src = f"checkpoint {reader.path.name}"
-        else:
-            src = "empty"
-        # warm up again from what the new replay holds before the learner samples
-        self.coord.set_stored({pid: ray.get(actor.counts.remote(), timeout=self.cfg.ray.call_timeout_s)})
-        # the learner and the workers keep running; they get the new handle
-        ray.get([self.learners[pid].set_replay.remote(actor)]
-                + [w.set_replays.remote(self.replays) for w in self.workers.values()],
-                timeout=self.cfg.ray.call_timeout_s)
-        self.log(f"replay of {name} died; rebuilt from {src}")
-
     def _check_timeouts(self) -> None:
-        now = time.monotonic()
-        limit = self.cfg.ray.call_timeout_s
-        for ref, call in list(self.inflight.items()):
-            if now - call.started <= limit:
-                continue
+        for ref, call in self.supervisor.overdue(self.inflight):
             del self.inflight[ref]
-            who = (f"rollout worker {call.index}" if call.role == "worker" else
-                   f"learner {policy_name(call.index, self.n)}" if call.role == "learner" else "evaluation")
-            self.log(f"{who}: call still running after {limit:.0f} s (ray.call_timeout_s); "
-                     "treating the actor as hung and rebuilding it")
-            if call.role == "worker":
-                ray.kill(self.workers[call.index], no_restart=False)  # Ray restarts it
-                self.worker_restarts += 1
-                self._wait_restarted(call.index)
-            elif call.role == "learner":
-                self._undo_samples(call)
-                self._rebuild_learner(call.index, reason="hung")
-            else:
-                ray.cancel(ref, force=True)  # a hung evaluation task: free its CPU; skipped
+            self._lost(call)
+            self.supervisor.recover_hung(ref, call)
 
     # ---------------------------------------------------------------- loop
     def _drain(self) -> None:
@@ -669,7 +503,7 @@ class RayRunner(RunnerBase):
         self._wait_inflight()
         now = time.monotonic()
         for w, actor in self.workers.items():
-            self.inflight[actor.flush.remote()] = _Call("worker", w, now)
+            self.inflight[actor.flush.remote()] = Call("worker", w, now)
         self._wait_inflight()
 
     def _wait_inflight(self) -> None:
@@ -683,15 +517,15 @@ class RayRunner(RunnerBase):
         self._drain()
         # every component's state is gathered next: a replay or an idle learner that died
         # since it was last used is rebuilt first instead of failing the checkpoint
-        self._rebuild_dead_replays()
-        self._rebuild_dead_learners()
+        self.supervisor.rebuild_dead_replays()
+        self.supervisor.rebuild_dead_learners()
         return super().checkpoint(final)
 
     def _start_eval(self) -> None:
         if any(c.role == "eval" for c in self.inflight.values()):
             return
         ref = _remote_eval.options(num_cpus=0).remote(self._cfg_ref, self._weights())
-        self.inflight[ref] = _Call("eval", 0, time.monotonic())
+        self.inflight[ref] = Call("eval", 0, time.monotonic())
 
     def _weights(self) -> dict[int, Any]:
         return {p: s.weights for p, s in ray.get(self.store.get.remote(),
@@ -702,12 +536,12 @@ class RayRunner(RunnerBase):
             counts = ray.get([a.counts.remote() for a in self.replays.values()],
                              timeout=self.cfg.ray.call_timeout_s)
         except (RayActorError, GetTimeoutError):
-            self._rebuild_dead_replays()
+            self.supervisor.rebuild_dead_replays()
             return
-        for pid, c in zip(self.replays, counts, strict=True):
-            self.metrics.on_replay(pid, c)
+        for p, c in zip(self.replays, counts, strict=True):
+            self.metrics.on_replay(p, c)
 
-    def run(self) -> dict[str, Any]:
+    def run(self) -> RunSummary:
         self.banner()
         self.log(f"ray: {len(self.workers)} rollout workers, {len(self.learners)} learners on "
                  f"{len(ray.nodes())} node(s), {ray.cluster_resources().get('CPU', 0):.0f} CPUs")
@@ -741,11 +575,11 @@ class RayRunner(RunnerBase):
         finally:
             self.release()
 
-    def finish(self) -> dict[str, Any]:
+    def finish(self) -> RunSummary:
         timeout = self.cfg.ray.call_timeout_s
         self._drain()
-        for pid, actor in self.learners.items():
-            self.coord.record_publish(pid, ray.get(actor.publish.remote(), timeout=timeout))
+        for p, actor in self.learners.items():
+            self.coord.record_publish(p, ray.get(actor.publish.remote(), timeout=timeout))
         self._refresh_replay_metrics()
         # the final checkpoint first (once; not again if nothing changed since the last one),
         # so a failing evaluation loses nothing
@@ -760,11 +594,12 @@ class RayRunner(RunnerBase):
                 by_worker[w] = by_worker.get(w, 0) + c
         partners = (ray.get(self.replays[self.br].xp_partners.remote(), timeout=timeout)
                     if self.br is not None else {})
-        summary = {"env_steps": self.coord.env_steps, "updates": dict(self.coord.updates),
-                   "checkpoint": str(path), "eval": dict(self.metrics.eval),
-                   "episodes_by_worker": dict(self.coord.episodes_by_worker),
-                   "replay_episodes_by_worker": by_worker, "br_xp_partners": partners,
-                   "worker_restarts": self.worker_restarts, "learner_rebuilds": self.learner_rebuilds}
+        summary = RunSummary(
+            env_steps=self.coord.env_steps, updates=dict(self.coord.updates), checkpoint=path,
+            eval=dict(self.metrics.eval), episodes_by_worker=dict(self.coord.episodes_by_worker),
+            replay_episodes_by_worker=by_worker, br_xp_partners=partners,
+            worker_restarts=self.worker_restarts, learner_rebuilds=self.learner_rebuilds,
+            replay_rebuilds=self.replay_rebuilds)
         self.shutdown()
         return summary
 

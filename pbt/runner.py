@@ -5,13 +5,16 @@ progress line, TensorBoard, evaluation scheduling and checkpoints; it talks
 to components only through a handful of hooks (get/set state of learners,
 buffers and the snapshot store). `SerialRunner` implements the hooks with
 the objects in this process; `pbt.ray_runtime.RayRunner` with Ray actors.
+Both train through `pbt.trainer.PolicyTrainer`, route episodes with
+`pbt.core.route`, leave every flow-control decision to the `Coordinator`,
+and end with a `RunSummary`.
 
 Run directory layout::
 
     <logdir>/config.yaml     the full config of the run (every default filled in)
     <logdir>/tb/             TensorBoard events (one tree per run)
     <logdir>/checkpoints/    ckpt-<tag>/ directories and LATEST (see pbt.checkpoint)
-    <logdir>/.lock           flock-ed by the run using the directory (its pid); gone at its end
+    <logdir>/.lock           flock-ed by the run using the directory (its process id); gone at its end
 
 Checkpoints: every `checkpoint.every_s` while the budget lasts, once at the end (before
 the final evaluation; not again when nothing changed since the last one), and on Ctrl-C
@@ -24,6 +27,7 @@ import abc
 import signal
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -37,7 +41,6 @@ from pbt.builder import (
     make_buffers,
     make_learner,
     make_worker,
-    sample_key,
 )
 from pbt.checkpoint import (
     CheckpointError,
@@ -49,18 +52,52 @@ from pbt.checkpoint import (
     resume_hint,
 )
 from pbt.config import to_dict
-from pbt.core import Snapshot, policy_name
+from pbt.core import Actor, Learner, Snapshot, policy_name, route
 from pbt.evaluation import evaluation_report
 from pbt.metrics import RunMetrics
 from pbt.pool_config import RESUME_MAY_CHANGE, PoolConfig, config_defaults
 from pbt.schedule import Coordinator
 from pbt.snapshots import SnapshotStore
 from pbt.tb_logger import TBLogger
+from pbt.trainer import PolicyTrainer, TrainResult
 from replay.checkpoint import load_state, save_state
 
 
 def _print(message: str) -> None:
     print(message, flush=True)  # progress must show up promptly even when stdout is a file
+
+
+@dataclass
+class RunSummary:
+    """What `run()` returns at the end of a session (both runtimes). Counters cover the whole
+    run, earlier sessions of a resumed run included, unless said otherwise."""
+
+    env_steps: int
+    """Moves made in training games, summed over all workers."""
+    updates: dict[int, int]
+    """Update count of each policy's learner, by policy id."""
+    checkpoint: Path
+    """The final checkpoint (written at the end, or the last one when nothing changed since)."""
+    eval: dict[str, float]
+    """The final evaluation's scalars (`eval/sp/<p>`, `eval/xp/<member>`, ...)."""
+    episodes_by_worker: dict[int, int]
+    """Finished games per rollout worker id, as the coordinator counted them."""
+    replay_episodes_by_worker: dict[int, int] = field(default_factory=dict)
+    """Episodes the replay buffers received per worker id, as the buffers counted them (an XP
+    game counts once in each of its two buffers)."""
+    br_xp_partners: dict[int, int] = field(default_factory=dict)
+    """Games in the BR's XP buffer per member id ({} without a BR)."""
+    worker_restarts: int = 0
+    """Rollout workers restarted after dying or hanging (Ray runtime)."""
+    learner_rebuilds: int = 0
+    """Learner actors rebuilt from a checkpoint in this session (Ray runtime)."""
+    replay_rebuilds: int = 0
+    """Replay actors rebuilt from a checkpoint in this session (Ray runtime)."""
+
+
+def _saver(state: dict[str, Any]) -> Callable[[Path], None]:
+    """Writes `state` as a replay file at the path it is given (a checkpoint stage's)."""
+    return lambda path: save_state(path, state)
 
 
 class StopOnInterrupt:
@@ -208,7 +245,7 @@ class RunnerBase(abc.ABC):
     def log_scalars(self, step: int, scalars: dict[str, float]) -> None: ...
 
     @abc.abstractmethod
-    def run(self) -> dict[str, Any]: ...
+    def run(self) -> RunSummary: ...
 
     # -------------------------------------------------------------- checkpoint
     def checkpoint(self, final: bool = False) -> Path:
@@ -216,12 +253,12 @@ class RunnerBase(abc.ABC):
         t0 = time.monotonic()
         with self.ckpt_writer.begin(tag) as stage:
             stage.save_state("coordinator", self.coord.state_dict())
-            for pid, state in self.learner_states().items():
-                stage.save_state(f"learner_{pid}", state)
+            for p, state in self.learner_states().items():
+                stage.save_state(f"learner_{p}", state)
             stage.save_state("store", self.store_state())
             if self.cfg.checkpoint.save_replay:
-                for pid, state in self.buffer_states().items():
-                    stage.save_file(f"replay_{pid}.npz", lambda path, s=state: save_state(path, s))
+                for p, state in self.buffer_states().items():
+                    stage.save_file(f"replay_{p}.npz", _saver(state))
             meta = {
                 "env_steps": self.coord.env_steps, "episodes": self.coord.episodes,
                 "updates": {str(k): v for k, v in self.coord.updates.items()},
@@ -272,10 +309,10 @@ class RunnerBase(abc.ABC):
         def state(name: str) -> Any:
             return states[name] if name in states else reader.load_state(name)
 
-        learners = {pid: state(f"learner_{pid}") for pid in self.policy_ids}
+        learners = {p: state(f"learner_{p}") for p in self.policy_ids}
         buffers = None
         if reader.meta.get("replay_saved"):
-            buffers = {pid: load_state(reader.file(f"replay_{pid}.npz")) for pid in self.policy_ids}
+            buffers = {p: load_state(reader.file(f"replay_{p}.npz")) for p in self.policy_ids}
         store = state("store")
         self.coord.load_state_dict(state("coordinator"))
         self.load_components(learners, buffers, store)
@@ -379,13 +416,16 @@ class SerialRunner(RunnerBase):
                  log: Callable[[str], None] | None = None):
         super().__init__(cfg, logdir, resume, log)
         torch.set_num_threads(cfg.ray.learner_torch_threads)
-        self.learners = {pid: make_learner(cfg, pid, self.dims) for pid in self.policy_ids}
-        self.buffers: dict[int, PolicyBuffers] = {pid: make_buffers(cfg, pid) for pid in self.policy_ids}
+        self.learners: dict[int, Learner] = {p: make_learner(cfg, p, self.dims) for p in self.policy_ids}
+        self.buffers: dict[int, PolicyBuffers] = {p: make_buffers(cfg, p) for p in self.policy_ids}
         self.store = SnapshotStore()
-        for learner in self.learners.values():
-            self.store.put(learner.snapshot())
+        self.trainers = {p: PolicyTrainer.of(cfg, self.learners[p], self.buffers[p], self.store)
+                         for p in self.policy_ids}
+        for trainer in self.trainers.values():
+            trainer.publish()
         # a resumed session's workers play new decks and exploration noise (seeded by session)
-        self.workers = [make_worker(cfg, w, session=self.resumes) for w in range(cfg.rollout.num_workers)]
+        self.workers: list[Actor] = [make_worker(cfg, w, session=self.resumes)
+                                     for w in range(cfg.rollout.num_workers)]
         if self.resume_from is not None:
             try:
                 self.restore(self.resume_from)
@@ -393,31 +433,31 @@ class SerialRunner(RunnerBase):
                 self.release()
                 raise
         self.tb = TBLogger(self.logdir / "tb")
-        for pid in self.policy_ids:
-            self.coord.record_publish(pid, self.store.versions()[pid])
+        for p in self.policy_ids:
+            self.coord.record_publish(p, self.store.versions()[p])
         matches = self.coord.matches()
         for w in self.workers:
             w.set_matches(matches)
 
     # hooks
     def learner_states(self) -> dict[int, dict[str, Any]]:
-        return {pid: lrn.state_dict() for pid, lrn in self.learners.items()}
+        return {p: lrn.state_dict() for p, lrn in self.learners.items()}
 
     def buffer_states(self) -> dict[int, dict[str, Any]]:
-        return {pid: b.state_dict() for pid, b in self.buffers.items()}
+        return {p: b.state_dict() for p, b in self.buffers.items()}
 
     def buffer_counts(self) -> dict[int, dict[str, int]]:
-        return {pid: b.counts() for pid, b in self.buffers.items()}
+        return {p: b.counts() for p, b in self.buffers.items()}
 
     def store_state(self) -> dict[str, Any]:
         return self.store.state_dict()
 
     def load_components(self, learners, buffers, store) -> None:
-        for pid, state in learners.items():
-            self.learners[pid].load_state_dict(state)
+        for p, state in learners.items():
+            self.learners[p].load_state_dict(state)
         if buffers is not None:
-            for pid, state in buffers.items():
-                self.buffers[pid].load_state_dict(state)
+            for p, state in buffers.items():
+                self.buffers[p].load_state_dict(state)
         self.store.load_state_dict(store)
 
     def log_scalars(self, step: int, scalars: dict[str, float]) -> None:
@@ -428,19 +468,16 @@ class SerialRunner(RunnerBase):
             self.tb.image(tag, step, png)
 
     # loop
-    def _update(self, pid: int) -> None:
-        sp, xp = self.buffers[pid].sample()
-        members = list(self.store.get(range(self.n)).values())
-        learner = self.learners[pid]
-        extras = learner.update(sp, xp, members)
-        self.buffers[pid].update_priorities(sample_key(sp), extras["sp_priorities"], sample_key(xp),
-                                            extras.get("xp_priorities"))
-        self.coord.record_update(pid, learner.num_updates, len(sp.indices) + (len(xp.indices) if xp else 0))
-        self.metrics.on_update(pid, extras)
-        if learner.num_updates % self.cfg.flow.publish_every == 0:
-            self.coord.record_publish(pid, self.store.put(learner.snapshot()))
+    def _train(self, policy_id: int) -> TrainResult:
+        """One update of `policy_id`, reported to the coordinator and the metrics."""
+        result = self.trainers[policy_id].train(1)
+        self.coord.record_update(policy_id, result.num_updates, result.sampled)
+        self.metrics.on_update(policy_id, result.extras)
+        if result.published is not None:
+            self.coord.record_publish(policy_id, result.published)
+        return result
 
-    def run(self) -> dict[str, Any]:
+    def run(self) -> RunSummary:
         try:
             self.banner()
             with StopOnInterrupt(self.log) as stop:
@@ -458,38 +495,41 @@ class SerialRunner(RunnerBase):
         for w in self.workers:
             w.set_snapshots(self.store.newer_than(w.versions))
             episodes, stats = w.run(self.cfg.rollout.steps_per_call)
-            by_policy: dict[int, list] = {}
-            for ep in episodes:
-                for pid in set(ep.policy_ids):
-                    by_policy.setdefault(pid, []).append(ep)
-            for pid, eps in by_policy.items():
-                self.buffers[pid].add(eps)
+            for (p, _), group in route(episodes).items():
+                self.buffers[p].add(group)
             self.coord.record_rollout(stats)
             self.metrics.on_rollout(stats)
-        # learners: round robin while the flow control allows; without a samples-per-insert
-        # bound, one update each per rollout round keeps the serial loop finite
+        # learners: round robin while the flow control allows (every policy's permission is
+        # decided before any of them updates); without a samples-per-insert bound, one update
+        # each per rollout round keeps the serial loop finite
         for _ in range(10_000):
-            ready = [pid for pid in self.policy_ids
-                     if self.coord.may_update(pid) and self.buffers[pid].can_sample()]
-            for pid in ready:
-                self._update(pid)
+            ready = [p for p in self.policy_ids
+                     if self.coord.may_update(p) and self.buffers[p].can_sample()]
+            for p in ready:
+                self._train(p)
             if not ready or self.cfg.flow.max_samples_per_insert <= 0:
                 break
-        for pid in self.policy_ids:
-            self.metrics.on_replay(pid, self.buffers[pid].counts())
+        for p in self.policy_ids:
+            self.metrics.on_replay(p, self.buffers[p].counts())
         if self.eval_due():
             self.evaluate_now(self.store.get())
         self.periodic()
 
-    def finish(self) -> dict[str, Any]:
-        for pid, learner in self.learners.items():
-            self.coord.record_publish(pid, self.store.put(learner.snapshot()))
+    def finish(self) -> RunSummary:
+        for p, trainer in self.trainers.items():
+            self.coord.record_publish(p, trainer.publish())
         # the final checkpoint first (once; not again if nothing changed since the last one),
         # so a failing evaluation loses nothing
         path = self.checkpoint_if_changed(final=True)
         self.evaluate_now(self.store.get())
         self.periodic(force=True, checkpoint=False)
-        summary = {"env_steps": self.coord.env_steps, "updates": dict(self.coord.updates),
-                   "checkpoint": str(path), "eval": dict(self.metrics.eval),
-                   "episodes_by_worker": dict(self.coord.episodes_by_worker)}
-        return summary
+        by_worker: dict[int, int] = {}
+        for buffers in self.buffers.values():
+            for w, c in buffers.episodes_by_worker.items():
+                by_worker[w] = by_worker.get(w, 0) + c
+        return RunSummary(
+            env_steps=self.coord.env_steps, updates=dict(self.coord.updates), checkpoint=path,
+            eval=dict(self.metrics.eval), episodes_by_worker=dict(self.coord.episodes_by_worker),
+            replay_episodes_by_worker=by_worker,
+            br_xp_partners=dict(self.buffers[self.br].xp_partners) if self.br is not None else {},
+            worker_restarts=self.worker_restarts)

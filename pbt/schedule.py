@@ -16,7 +16,19 @@ as *targets* instead of a lock step:
 
 The coordinator observes (rollout stats, update counters) and decides; it
 never reaches into learners or buffers, so the same decisions drive both
-runtimes and are tested without either (docs/design.md §9).
+runtimes and are tested without either (docs/design.md §9). It is the only
+owner of this state: runtimes report through the `record_*` methods and, for
+update calls in flight (Ray runtime), through `reserve` / `settle` / `cancel`;
+nothing else writes its attributes.
+
+Serial runtime: ``may_update(p)`` before each single update, then
+``record_update``. Ray runtime, per learner call::
+
+    k = coord.updates_allowed(p)        # 0: no call now
+    coord.reserve(p, k)                 # the call's samples count from now on
+    ...                                 # the call runs k updates, or fewer
+    coord.settle(p, k, num_updates, sampled)     # or, if the call was lost:
+    coord.cancel(p, k)
 """
 
 from __future__ import annotations
@@ -27,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from pbt.config import check
-from pbt.core import EpisodeKind, Match, RolloutStats, br_id
+from pbt.core import EpisodeKind, Match, RolloutStats, br_id, route_counts
 
 
 @dataclass
@@ -95,6 +107,10 @@ class FlowConfig:
     snapshots an episode is played with; 1 still overlaps acting with learning."""
     max_inflight_updates: int = 1
     """Update calls in flight per learner (Ray runtime); 1 keeps sampling on fresh priorities."""
+    max_updates_per_call: int = 8
+    """Most updates one learner call may run (Ray runtime; the serial runtime updates one at a
+    time). Why: a call per update costs a round trip each; a long call holds its samples'
+    reservation and its results (counters, published versions) back from the coordinator."""
 
     def __post_init__(self) -> None:
         check(self.warmup_episodes >= 1, "warmup_episodes", f"must be >= 1, got {self.warmup_episodes}")
@@ -106,6 +122,8 @@ class FlowConfig:
         check(self.br_max_staleness >= 0, "br_max_staleness", f"must be >= 0, got {self.br_max_staleness}")
         check(self.max_inflight_rollouts >= 1, "max_inflight_rollouts", "must be >= 1")
         check(self.max_inflight_updates >= 1, "max_inflight_updates", "must be >= 1")
+        check(self.max_updates_per_call >= 1, "max_updates_per_call",
+              f"must be >= 1, got {self.max_updates_per_call}")
 
 
 def weighted_cycle(weights: list[tuple[Match, float]], length: int) -> list[Match]:
@@ -131,7 +149,14 @@ def weighted_cycle(weights: list[tuple[Match, float]], length: int) -> list[Matc
 
 
 class Coordinator:
-    """Schedule state and decisions (see module docstring). Checkpointable."""
+    """Schedule state and decisions (see module docstring). Checkpointable.
+
+    Counters (all keyed by policy id; read them freely, write them only through the methods):
+    `inserted[(policy_id, kind)]` episodes routed to a buffer; `sampled` episodes drawn by
+    finished updates; `updates` the learner's update count; `published` its newest snapshot
+    version (-1: none); `in_flight` updates asked of calls still running (Ray runtime; 0
+    whenever a checkpoint is taken, and not saved).
+    """
 
     def __init__(self, pop: PopulationConfig, flow: FlowConfig, sp_batch: int, xp_batch: int):
         self.pop = pop
@@ -143,9 +168,10 @@ class Coordinator:
         self.env_steps = 0
         self.episodes = 0
         self.inserted: dict[tuple[int, EpisodeKind], int] = {}
-        self.sampled: dict[int, int] = {pid: 0 for pid in self.policy_ids}
-        self.updates: dict[int, int] = {pid: 0 for pid in self.policy_ids}
-        self.published: dict[int, int] = {pid: -1 for pid in self.policy_ids}
+        self.sampled: dict[int, int] = {p: 0 for p in self.policy_ids}
+        self.updates: dict[int, int] = {p: 0 for p in self.policy_ids}
+        self.published: dict[int, int] = {p: -1 for p in self.policy_ids}
+        self.in_flight: dict[int, int] = {p: 0 for p in self.policy_ids}
         # newest version of member i seen acting in an XP game with the BR
         self.xp_member_version: dict[int, int] = {i: -1 for i in range(pop.n_members)}
         self.episodes_by_worker: dict[int, int] = {}
@@ -172,17 +198,16 @@ class Coordinator:
 
     # ------------------------------------------------------------- observation
     def record_rollout(self, stats: RolloutStats) -> None:
+        """A rollout call's games, once they are in their buffers."""
         self.env_steps += stats.env_steps
         E = stats.num_episodes
         if E == 0:
             return
         self.episodes += E
         self.episodes_by_worker[stats.worker] = self.episodes_by_worker.get(stats.worker, 0) + E
-        ids, xp = stats.policy_ids, stats.is_xp
-        # destinations (Algorithm 1): SP (i, i) -> SPB_i; XP (i, BR) -> XPB_i and XPB_BR
-        for kind, pids in (("sp", ids[~xp, 0]), ("xp", ids[xp].ravel())):
-            for pid, n in zip(*np.unique(pids, return_counts=True), strict=True):
-                self.inserted[(int(pid), kind)] = self.inserted.get((int(pid), kind), 0) + int(n)
+        ids, xp = stats.policy_ids, stats.is_xp  # [E, 2], [E]
+        for dest, n in route_counts(ids, xp).items():
+            self.inserted[dest] = self.inserted.get(dest, 0) + n
         if self.br is not None and xp.any():
             x_ids, x_ver = ids[xp], stats.policy_versions[xp]
             seat = (x_ids[:, 0] == self.br).astype(np.int64)  # the member's seat
@@ -198,25 +223,37 @@ class Coordinator:
         after they were restored or rebuilt: warm-up counts from these sizes, not from every
         insert the run has seen (the buffers may have restarted empty, or lost the inserts of
         calls still in flight when a replay died)."""
-        for pid, c in counts.items():
+        for policy_id, c in counts.items():
             for kind in ("sp", "xp"):
                 if f"{kind}_size" in c:
-                    self.warm_offset[(pid, kind)] = self.inserted.get((pid, kind), 0) - int(c[f"{kind}_size"])
+                    self.warm_offset[(policy_id, kind)] = (self.inserted.get((policy_id, kind), 0)
+                                                           - int(c[f"{kind}_size"]))
 
-    def record_update(self, pid: int, num_updates: int, sampled: int) -> None:
-        self.updates[pid] = num_updates
-        self.sampled[pid] += sampled
+    def record_update(self, policy_id: int, num_updates: int, sampled: int) -> None:
+        """Learner `policy_id` now has `num_updates` updates in all (a learner rebuilt from a
+        checkpoint may have fewer than before), having drawn `sampled` more episodes."""
+        self.updates[policy_id] = num_updates
+        self.sampled[policy_id] += sampled
 
-    def record_publish(self, pid: int, version: int) -> None:
-        self.published[pid] = max(self.published[pid], version)
+    def record_publish(self, policy_id: int, version: int) -> None:
+        self.published[policy_id] = max(self.published[policy_id], version)
 
     # --------------------------------------------------------------- decisions
-    def trains_on_xp(self, pid: int) -> bool:
+    def trains_on_xp(self, policy_id: int) -> bool:
         return self.br is not None
 
-    def batch_sizes(self, pid: int) -> tuple[int, int]:
-        """(SP, XP) episodes per update of learner `pid`."""
-        return (self.sp_batch, self.xp_batch if self.trains_on_xp(pid) else 0)
+    def batch_sizes(self, policy_id: int) -> tuple[int, int]:
+        """(SP, XP) episodes per update of learner `policy_id`."""
+        return (self.sp_batch, self.xp_batch if self.trains_on_xp(policy_id) else 0)
+
+    def _inserted(self, policy_id: int) -> int:
+        return self.inserted.get((policy_id, "sp"), 0) + self.inserted.get((policy_id, "xp"), 0)
+
+    def _committed(self, policy_id: int) -> int:
+        """Episodes drawn, plus those reserved by the calls in flight: what the
+        samples-per-insert bounds compare, so calls in flight cannot overshoot."""
+        spb, xpb = self.batch_sizes(policy_id)
+        return self.sampled[policy_id] + self.in_flight[policy_id] * (spb + xpb)
 
     def member_staleness(self) -> dict[int, int]:
         """Member updates between its latest snapshot and the newest one in the BR's XP data."""
@@ -224,32 +261,32 @@ class Coordinator:
                 if self.xp_member_version[i] >= 0 else -1
                 for i in range(self.pop.n_members)}
 
-    def may_update(self, pid: int) -> bool:
-        """Whether learner `pid` may run one more update now (reason in `self.blocked`)."""
-        sp_in = self.inserted.get((pid, "sp"), 0)
-        xp_in = self.inserted.get((pid, "xp"), 0)
-        sp_now = sp_in - self.warm_offset.get((pid, "sp"), 0)
-        xp_now = xp_in - self.warm_offset.get((pid, "xp"), 0)
+    def may_update(self, policy_id: int) -> bool:
+        """Whether learner `policy_id` may run one more update now (reason in `self.blocked`)."""
+        sp_in = self.inserted.get((policy_id, "sp"), 0)
+        xp_in = self.inserted.get((policy_id, "xp"), 0)
+        sp_now = sp_in - self.warm_offset.get((policy_id, "sp"), 0)
+        xp_now = xp_in - self.warm_offset.get((policy_id, "xp"), 0)
         warm = self.flow.warmup_episodes
-        if sp_now < warm or (self.trains_on_xp(pid) and xp_now < warm):
-            self.blocked[pid] = "warmup"
+        if sp_now < warm or (self.trains_on_xp(policy_id) and xp_now < warm):
+            self.blocked[policy_id] = "warmup"
             return False
-        spb, xpb = self.batch_sizes(pid)
+        spb, xpb = self.batch_sizes(policy_id)
         spi = self.flow.max_samples_per_insert
-        if spi > 0 and self.sampled[pid] + spb + xpb > spi * (sp_in + xp_in):
-            self.blocked[pid] = "samples_per_insert"
+        if spi > 0 and self._committed(policy_id) + spb + xpb > spi * (sp_in + xp_in):
+            self.blocked[policy_id] = "samples_per_insert"
             return False
-        if pid == self.br:
+        if policy_id == self.br:
             ratio = self.flow.br_updates_per_member_update
             slowest = min(self.updates[i] for i in range(self.pop.n_members))
-            if ratio > 0 and self.updates[pid] + 1 > ratio * slowest + 1:
-                self.blocked[pid] = "br_ratio"
+            if ratio > 0 and self.updates[policy_id] + 1 > ratio * slowest + 1:
+                self.blocked[policy_id] = "br_ratio"
                 return False
             stale = self.member_staleness()
             if any(s < 0 or s > self.flow.br_max_staleness for s in stale.values()):
-                self.blocked[pid] = "member_staleness"
+                self.blocked[policy_id] = "member_staleness"
                 return False
-        self.blocked.pop(pid, None)
+        self.blocked.pop(policy_id, None)
         return True
 
     def rollouts_allowed(self) -> bool:
@@ -257,18 +294,67 @@ class Coordinator:
         low = self.flow.min_samples_per_insert
         if low <= 0:
             return True
-        for pid in self.policy_ids:
-            inserted = self.inserted.get((pid, "sp"), 0) + self.inserted.get((pid, "xp"), 0)
-            if self.sampled[pid] < low * inserted and self.may_update(pid):
+        for policy_id in self.policy_ids:
+            if (self._committed(policy_id) < low * self._inserted(policy_id)
+                    and self.may_update(policy_id)):
                 return False
         return True
 
+    # ------------------------------------------------- update calls in flight (Ray runtime)
+    def updates_allowed(self, policy_id: int) -> int:
+        """How many updates one more call of learner `policy_id` may run now (0: no call).
+
+        `may_update`, then as many updates as fit, at most `flow.max_updates_per_call`: under
+        `max_samples_per_insert` counting the samples of the calls in flight, and for the BR
+        under its ratio bound counting the updates of the calls in flight.
+        """
+        if not self.may_update(policy_id):
+            return 0
+        spb, xpb = self.batch_sizes(policy_id)
+        cap = self.flow.max_updates_per_call
+        spi = self.flow.max_samples_per_insert
+        if spi > 0:
+            room = int((spi * self._inserted(policy_id) - self._committed(policy_id)) // (spb + xpb))
+            cap = min(cap, room)
+        ratio = self.flow.br_updates_per_member_update
+        if policy_id == self.br and ratio > 0:
+            slowest = min(self.updates[i] for i in range(self.pop.n_members))
+            room = int(ratio * slowest + 1 - self.updates[policy_id] - self.in_flight[policy_id])
+            cap = min(cap, room)
+        return max(cap, 0)
+
+    def reserve(self, policy_id: int, num_updates: int) -> None:
+        """A call of `num_updates` updates of learner `policy_id` goes out: its samples count
+        against the bounds from now on (`num_updates` times the batch sizes)."""
+        if num_updates < 1:
+            raise ValueError(f"reserve: num_updates must be >= 1, got {num_updates}")
+        self.in_flight[policy_id] += num_updates
+
+    def settle(self, policy_id: int, asked: int, num_updates: int, sampled: int) -> None:
+        """A call reserved with `asked` updates returned: the learner now has `num_updates`
+        updates in all, and the call drew `sampled` episodes (fewer than reserved when the
+        replay ran short and the call stopped early)."""
+        self._release(policy_id, asked, "settle")
+        self.record_update(policy_id, num_updates, sampled)
+
+    def cancel(self, policy_id: int, asked: int) -> None:
+        """A call reserved with `asked` updates was lost (its learner died or hung): nothing
+        it drew is counted."""
+        self._release(policy_id, asked, "cancel")
+
+    def _release(self, policy_id: int, asked: int, who: str) -> None:
+        if not 1 <= asked <= self.in_flight[policy_id]:
+            raise ValueError(f"{who}: {asked} updates of policy {policy_id} were not reserved "
+                             f"({self.in_flight[policy_id]} in flight)")
+        self.in_flight[policy_id] -= asked
+
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
+        """The counters a resume continues from (`in_flight` is 0 at a checkpoint, not saved)."""
         return {
             "env_steps": self.env_steps,
             "episodes": self.episodes,
-            "inserted": [[pid, kind, n] for (pid, kind), n in sorted(self.inserted.items())],
+            "inserted": [[p, kind, n] for (p, kind), n in sorted(self.inserted.items())],
             "sampled": {str(k): v for k, v in self.sampled.items()},
             "updates": {str(k): v for k, v in self.updates.items()},
             "published": {str(k): v for k, v in self.published.items()},
@@ -280,7 +366,7 @@ class Coordinator:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.env_steps = int(state["env_steps"])
         self.episodes = int(state["episodes"])
-        self.inserted = {(int(pid), kind): int(n) for pid, kind, n in state["inserted"]}
+        self.inserted = {(int(p), kind): int(n) for p, kind, n in state["inserted"]}
 
         def ints(d: dict[str, Any]) -> dict[int, int]:
             return {int(k): int(v) for k, v in d.items()}
@@ -291,3 +377,4 @@ class Coordinator:
         self.xp_member_version = ints(state["xp_member_version"])
         self.episodes_by_worker = ints(state["episodes_by_worker"])
         self.xp_partners_of_br = ints(state["xp_partners_of_br"])
+        self.in_flight = {p: 0 for p in self.policy_ids}

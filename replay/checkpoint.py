@@ -39,7 +39,12 @@ def save_state(path: str | os.PathLike, state: dict[str, Any], compress: bool = 
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
     try:
         with os.fdopen(fd, "wb") as fh:
-            (np.savez_compressed if compress else np.savez)(fh, **arrays)
+            # allow_pickle named, so that no state key can be taken for it (object arrays
+            # were refused above, so it changes nothing in the file)
+            if compress:
+                np.savez_compressed(fh, allow_pickle=False, **arrays)
+            else:
+                np.savez(fh, allow_pickle=False, **arrays)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)

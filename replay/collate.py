@@ -1,11 +1,11 @@
 """Pad whole episodes of different lengths into one `Batch` (the learner's hot path).
 
-Each field gets one preallocated array already holding its padding value;
-each episode is then copied into its rows once. Padding steps (``t >= T_b``)
-hold: ``mask`` False, zero observations, a legal mask with only the no-op
-(last index) set, action = the no-op, acting 0, reward 0, aux class 2
-("other") with ``aux_mask`` False, and ``logp_mu`` 0. A network can run over
-them without NaNs; losses weight by ``mask``.
+Each step field of `pbt.core.STEP_SPECS` gets one preallocated array of its
+``batch_dtype`` already holding its ``pad``; each episode is then copied into its rows
+once. Padding steps (``t >= T_b``) hold: ``mask`` False, zero observations, a legal mask
+with only the no-op (last index) set, action = the no-op, acting 0, reward 0, aux class 2
+("other") with ``aux_mask`` False, and ``logp_mu`` 0. A network can run over them without
+NaNs; losses weight by ``mask``.
 
 The replay stores observations bit-packed (`pbt.core.pack_obs`); it passes
 ``obs_dim`` and collate pads the packed bytes, then unpacks the whole batch
@@ -18,10 +18,33 @@ from typing import Sequence
 
 import numpy as np
 
-from pbt.core import Batch, Episode, packed_width, unpack_obs
+from pbt.core import (
+    EPISODE_FIELD,
+    NOOP,
+    STEP_SPECS,
+    Batch,
+    Episode,
+    FieldSpec,
+    packed_width,
+    unpack_obs,
+)
 
-AUX_PAD = 2
+AUX_PAD = EPISODE_FIELD["aux"].pad
 """Aux class written on padding steps ('other')."""
+
+
+def _padded(spec: FieldSpec, B: int, T: int, sizes: dict[str, int]) -> np.ndarray:
+    """[B, T, ...] of `spec.batch_dtype` filled with its pad. A no-op pad over the moves
+    (legal's last axis A) starts all False: `collate` sets the no-op column on padding."""
+    shape = (B, *spec.shape(dict(sizes, T=T)))
+    fill: float
+    if spec.pad == NOOP:
+        fill = 0 if spec.dims[-1] == "A" else sizes["A"] - 1
+    else:
+        fill = spec.pad
+    if fill == 0:
+        return np.zeros(shape, dtype=spec.batch_dtype)
+    return np.full(shape, fill, dtype=spec.batch_dtype)
 
 
 def _check_vector(x: np.ndarray | None, B: int, name: str, dtype: type, fill: float) -> np.ndarray:
@@ -89,32 +112,22 @@ def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray 
     T = int(lengths.max())
     noop = A - 1
 
-    obs = np.zeros((B, T, 2, D), dtype=np.uint8)           # [B, T, 2, D] (D: packed bytes if obs_dim)
-    legal = np.zeros((B, T, 2, A), dtype=bool)              # [B, T, 2, A]
-    action = np.full((B, T, 2), noop, dtype=np.int64)       # [B, T, 2]
-    acting = np.zeros((B, T), dtype=np.int64)               # [B, T]
-    reward = np.zeros((B, T), dtype=np.float32)             # [B, T]
-    aux = np.full((B, T, 2, H), AUX_PAD, dtype=np.int64)    # [B, T, 2, H]
-    aux_mask = np.zeros((B, T, 2, H), dtype=bool)           # [B, T, 2, H]
-    logp_mu = np.zeros((B, T), dtype=np.float32)            # [B, T]
+    # name -> [B, T, ...]: obs [B, T, 2, D] (D: packed bytes if obs_dim), legal [B, T, 2, A],
+    # action [B, T, 2], acting, reward, logp_mu [B, T], aux and aux_mask [B, T, 2, H]
+    out = {spec.name: _padded(spec, B, T, {"D": D, "A": A, "H": H}) for spec in STEP_SPECS}
+    onehot_noop = [out[s.name] for s in STEP_SPECS if s.pad == NOOP and s.dims[-1] == "A"]
     for b, ep in enumerate(episodes):
         t = int(lengths[b])
-        obs[b, :t] = ep.obs
-        legal[b, :t] = ep.legal
-        legal[b, t:, :, noop] = True
-        action[b, :t] = ep.action
-        acting[b, :t] = ep.acting
-        reward[b, :t] = ep.reward
-        aux[b, :t] = ep.aux
-        aux_mask[b, :t] = ep.aux_mask
-        logp_mu[b, :t] = ep.logp_mu
+        for name, arr in out.items():
+            arr[b, :t] = getattr(ep, name)
+        for arr in onehot_noop:
+            arr[b, t:, ..., noop] = True
     if obs_dim is not None:
-        obs = unpack_obs(obs, obs_dim)                      # [B, T, 2, obs_dim]
+        out["obs"] = unpack_obs(out["obs"], obs_dim)        # [B, T, 2, obs_dim]
     mask = np.arange(T)[None, :] < lengths[:, None]         # [B, T]
 
     return Batch(
-        obs=obs, legal=legal, action=action, acting=acting, reward=reward, aux=aux,
-        aux_mask=aux_mask, logp_mu=logp_mu, mask=mask, length=lengths, train_seat=train_seat,
+        **out, mask=mask, length=lengths, train_seat=train_seat,
         is_weight=_check_vector(is_weight, B, "is_weight", np.float32, 1.0),
         indices=_check_vector(indices, B, "indices", np.int64, -1),
         policy_ids=policy_ids, policy_versions=policy_versions, kind=kind,

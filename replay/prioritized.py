@@ -40,12 +40,16 @@ import dataclasses
 import json
 import os
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
 from pbt.config import check
 from pbt.core import (
+    EPISODE_FIELD,
+    EPISODE_FIELDS,
+    STEP_FIELDS,
+    STEP_SPECS,
     Batch,
     Episode,
     EpisodeBatch,
@@ -63,21 +67,11 @@ STATE_FORMAT = "trajedi-replay-v2"
 """v2: ``ep_obs`` holds bit-packed observations [sum T, 2, ceil(D / 8)]."""
 _OLD_FORMATS = {"trajedi-replay-v1": "one byte per observation bit"}
 
-# Field -> (ndim, dtype) an Episode must have to be stored; the dtypes are
-# those documented in pbt.core.Episode. Checked exactly so that memory use is
-# what the docs say and a saved buffer restores bit for bit. Stored records
-# have the same fields with obs bit-packed (still 3-d uint8, last axis ceil(D / 8)).
-_EPISODE_ARRAYS: dict[str, tuple[int, Any]] = {
-    "obs": (3, np.uint8),
-    "legal": (3, np.bool_),
-    "action": (2, np.int16),
-    "acting": (1, np.int8),
-    "reward": (1, np.float32),
-    "aux": (3, np.int8),
-    "aux_mask": (3, np.bool_),
-    "logp_mu": (1, np.float32),
-}
-_STEP_FIELDS = tuple(_EPISODE_ARRAYS)  # concatenated along T in the state dict
+# What an Episode must be to be stored is `pbt.core.EPISODE_FIELDS` (ndim and dtype checked
+# exactly, so that memory use is what the table says and a saved buffer restores bit for
+# bit). Stored records have the same fields with obs bit-packed (still 3-d uint8, last axis
+# ceil(D / 8)); per-step fields are concatenated along T in the state dict, in table order.
+_COLOUR_PERM = EPISODE_FIELD["colour_perm"]
 
 
 class ReplayStateError(StateFileError):
@@ -157,7 +151,8 @@ def _stored_episodes(steps: dict[str, np.ndarray], lengths: np.ndarray, colour_p
             **{name: arr[a:b] for name, arr in steps.items()}, colour_perm=colour_perm[i],
             policy_ids=(int(policy_ids[i, 0]), int(policy_ids[i, 1])),
             policy_versions=(int(policy_versions[i, 0]), int(policy_versions[i, 1])),
-            score=int(score[i]), kind=str(kind[i]), worker=int(worker[i])))  # type: ignore[arg-type]
+            # kind holds 'sp' / 'xp': from is_xp, or a state file's ep_kind written by state_dict
+            score=int(score[i]), kind=cast(EpisodeKind, str(kind[i])), worker=int(worker[i])))
     return out
 
 
@@ -169,12 +164,12 @@ def _episodes_from_state(need: Any, size: int, cap: int, obs_dim: int) -> list[E
                                f"got shape {lengths.shape}")
     total = int(lengths.sum())
     steps = {}
-    for name, (ndim, dtype) in _EPISODE_ARRAYS.items():
-        arr = np.asarray(need(f"ep_{name}"))
-        if arr.ndim != ndim or arr.shape[0] != total or arr.dtype != dtype:
-            raise ReplayStateError(f"replay state: ep_{name} has shape {arr.shape} dtype "
-                                   f"{arr.dtype}; expected {ndim} dims, {total} steps, {np.dtype(dtype)}")
-        steps[name] = arr
+    for spec in STEP_SPECS:
+        arr = np.asarray(need(f"ep_{spec.name}"))
+        if arr.ndim != spec.ndim or arr.shape[0] != total or arr.dtype != spec.dtype:
+            raise ReplayStateError(f"replay state: ep_{spec.name} has shape {arr.shape} dtype "
+                                   f"{arr.dtype}; expected {spec.ndim} dims, {total} steps, {spec.dtype}")
+        steps[spec.name] = arr
     if size and steps["obs"].shape[1:] != (2, packed_width(obs_dim)):
         raise ReplayStateError(f"replay state: ep_obs has shape {steps['obs'].shape}; bit-packed "
                                f"obs of D = {obs_dim} need [{total}, 2, {packed_width(obs_dim)}]")
@@ -183,8 +178,9 @@ def _episodes_from_state(need: Any, size: int, cap: int, obs_dim: int) -> list[E
     for k, v in per_ep.items():
         if v.shape[:1] != (size,):
             raise ReplayStateError(f"replay state: ep_{k} has {v.shape[:1]} entries, expected {size}")
-    if per_ep["colour_perm"].dtype != np.int8 or per_ep["colour_perm"].ndim != 3:
-        raise ReplayStateError(f"replay state: ep_colour_perm must be [N, 2, C] int8, got "
+    cp = _COLOUR_PERM
+    if per_ep["colour_perm"].dtype != cp.dtype or per_ep["colour_perm"].ndim != 1 + cp.ndim:
+        raise ReplayStateError(f"replay state: ep_colour_perm must be {cp.describe('N')}, got "
                                f"{per_ep['colour_perm'].shape} {per_ep['colour_perm'].dtype}")
     episodes: list[Episode | None] = [None] * cap
     episodes[:size] = _stored_episodes(steps, lengths, **per_ep)
@@ -192,15 +188,16 @@ def _episodes_from_state(need: Any, size: int, cap: int, obs_dim: int) -> list[E
 
 
 def _check_batch_steps(batch: EpisodeBatch, total: int) -> int:
-    """Check `batch.steps` against `_EPISODE_ARRAYS` (obs bit-packed); returns obs_dim."""
+    """Check `batch.steps` against `STEP_SPECS` (obs bit-packed); returns obs_dim."""
     D = batch.obs_dim
     if isinstance(D, bool) or not isinstance(D, (int, np.integer)) or D < 1:
         raise ValueError(f"add_batch: obs_dim must be a positive int, got {D!r}")
     D = int(D)
-    for name, (ndim, dtype) in _EPISODE_ARRAYS.items():
+    for spec in STEP_SPECS:
+        name, ndim = spec.name, spec.ndim
         arr = batch.steps.get(name)
-        if not isinstance(arr, np.ndarray) or arr.ndim != ndim or arr.dtype != dtype:
-            raise ValueError(f"add_batch: steps[{name!r}] must be a {ndim}-d {np.dtype(dtype)} array, "
+        if not isinstance(arr, np.ndarray) or arr.ndim != ndim or arr.dtype != spec.dtype:
+            raise ValueError(f"add_batch: steps[{name!r}] must be a {ndim}-d {spec.dtype} array, "
                              f"got {getattr(arr, 'shape', None)} {getattr(arr, 'dtype', type(arr).__name__)}")
         if arr.shape[0] != total or (ndim >= 2 and arr.shape[1] != 2):
             raise ValueError(f"add_batch: steps[{name!r}] has shape {arr.shape}; expected "
@@ -253,6 +250,11 @@ class PrioritizedEpisodeReplay:
     def __len__(self) -> int:
         return self._size
 
+    def _held(self) -> list[Episode]:
+        """The episodes of slots 0..len-1 (a list copy); none of these slots is empty: slots
+        fill in order from 0 and are only ever overwritten."""
+        return cast("list[Episode]", self._episodes[: self._size])
+
     def __getitem__(self, slot: int) -> Episode:
         """The episode stored in `slot` (0 <= slot < len), obs unpacked to [T, 2, D] (a new
         array); its other arrays are the stored ones and must not be modified."""
@@ -265,7 +267,7 @@ class PrioritizedEpisodeReplay:
     def stored_bytes(self) -> dict[str, int]:
         """Bytes of the arrays held for slots 0..len-1, by field ('obs' is bit-packed), and
         'total'. Counts each episode's own arrays (views into a batch by their own size)."""
-        fields = (*_STEP_FIELDS, "colour_perm")
+        fields = tuple(f.name for f in EPISODE_FIELDS)
         out = dict.fromkeys(fields, 0)
         for ep in self._episodes[: self._size]:
             for k in fields:
@@ -308,17 +310,17 @@ class PrioritizedEpisodeReplay:
     def _check_episode(self, ep: Episode) -> tuple[int, int, int, int]:
         if not isinstance(ep, Episode):
             raise TypeError(f"add: episode must be a pbt.core.Episode, got {type(ep).__name__}")
-        for name, (ndim, dtype) in _EPISODE_ARRAYS.items():
-            arr = getattr(ep, name)
+        for spec in STEP_SPECS:
+            name, arr = spec.name, getattr(ep, spec.name)
             if not isinstance(arr, np.ndarray):
                 raise TypeError(f"add: Episode.{name} must be a numpy array, got {type(arr).__name__}")
-            if arr.ndim != ndim:
-                raise ValueError(f"add: Episode.{name} must have {ndim} dims, got shape {arr.shape}")
-            if arr.dtype != dtype:
-                raise ValueError(f"add: Episode.{name} must have dtype {np.dtype(dtype)}, got {arr.dtype}")
+            if arr.ndim != spec.ndim:
+                raise ValueError(f"add: Episode.{name} must have {spec.ndim} dims, got shape {arr.shape}")
+            if arr.dtype != spec.dtype:
+                raise ValueError(f"add: Episode.{name} must have dtype {spec.dtype}, got {arr.dtype}")
         cp = ep.colour_perm
-        if not isinstance(cp, np.ndarray) or cp.ndim != 2 or cp.dtype != np.int8:
-            raise ValueError(f"add: Episode.colour_perm must be a [2, C] int8 array, got "
+        if not isinstance(cp, np.ndarray) or cp.ndim != _COLOUR_PERM.ndim or cp.dtype != _COLOUR_PERM.dtype:
+            raise ValueError(f"add: Episode.colour_perm must be a {_COLOUR_PERM.describe()} array, got "
                              f"{getattr(cp, 'shape', None)} {getattr(cp, 'dtype', type(cp).__name__)}")
         ep.validate()  # leading [T, 2] shapes, kind vs policy_ids
         if ep.kind not in ("sp", "xp"):
@@ -357,14 +359,14 @@ class PrioritizedEpisodeReplay:
             raw = float(_check_raw_priorities([priority], 1, "add: priority")[0])
             self._max_priority = max(self._max_priority, raw)
         do_copy = self.cfg.copy_on_add if copy is None else copy
-        copies = ({k: getattr(episode, k).copy() for k in (*_STEP_FIELDS, "colour_perm") if k != "obs"}
+        copies = ({f.name: getattr(episode, f.name).copy() for f in EPISODE_FIELDS if f.name != "obs"}
                   if do_copy else {})
         # Packed obs are a new array either way. Plain-int tuples, so a restored buffer
         # holds equal records.
         episode = dataclasses.replace(
             episode, **copies, obs=pack_obs(episode.obs),
-            policy_ids=tuple(int(x) for x in episode.policy_ids),
-            policy_versions=tuple(int(x) for x in episode.policy_versions),
+            policy_ids=(int(episode.policy_ids[0]), int(episode.policy_ids[1])),
+            policy_versions=(int(episode.policy_versions[0]), int(episode.policy_versions[1])),
             score=int(episode.score), worker=int(episode.worker))
         slot = self._ptr
         self._episodes[slot] = episode
@@ -396,8 +398,9 @@ class PrioritizedEpisodeReplay:
             raise ValueError("add_batch: every episode needs at least one step")
         D = _check_batch_steps(batch, total)
         cp = batch.colour_perm
-        if cp.ndim != 3 or cp.shape[:2] != (E, 2) or cp.dtype != np.int8:
-            raise ValueError(f"add_batch: colour_perm must be [{E}, 2, C] int8, got {cp.shape} {cp.dtype}")
+        if cp.ndim != 1 + _COLOUR_PERM.ndim or cp.shape[:2] != (E, 2) or cp.dtype != _COLOUR_PERM.dtype:
+            raise ValueError(f"add_batch: colour_perm must be {_COLOUR_PERM.describe(str(E))}, "
+                             f"got {cp.shape} {cp.dtype}")
         acting = batch.steps["acting"]
         if np.any((acting != 0) & (acting != 1)):
             raise ValueError(f"add_batch: acting must hold seats 0/1, got values {np.unique(acting)}")
@@ -417,7 +420,7 @@ class PrioritizedEpisodeReplay:
                              f"the buffer holds {self._dims}")
         src = batch.copy() if copy else batch
         episodes = _stored_episodes(
-            {k: src.steps[k] for k in _STEP_FIELDS}, lengths, src.colour_perm, src.policy_ids,
+            {k: src.steps[k] for k in STEP_FIELDS}, lengths, src.colour_perm, src.policy_ids,
             src.policy_versions, src.score, np.where(src.is_xp, "xp", "sp"), src.worker)
         raw = self._max_priority if self.cfg.insert_with_max_priority else self.cfg.initial_priority
         slots = (self._ptr + np.arange(E)) % self.cfg.capacity
@@ -473,7 +476,7 @@ class PrioritizedEpisodeReplay:
             learner_id = self.owner
         slots, gens, w = self.sample_indices(batch_size)
         assert self._dims is not None
-        return collate([self._episodes[s] for s in slots], learner_id, is_weight=w,  # type: ignore[misc]
+        return collate([self._episodes[s] for s in slots], learner_id, is_weight=w,
                        indices=slots, generations=gens, obs_dim=self._dims[0])
 
     # ------------------------------------------------------------------ priorities
@@ -526,7 +529,7 @@ class PrioritizedEpisodeReplay:
         ``ep_length`` [N] splits them; ``dims`` holds (D, A, H, C)); the numpy
         Generator state is a JSON string. Safe for ``np.savez`` (no pickle).
         """
-        eps = [self._episodes[i] for i in range(self._size)]
+        eps = self._held()
         D, A, H, C = self._dims if self._dims is not None else (0, 0, 0, 0)
         state: dict[str, Any] = {
             "format": STATE_FORMAT,
@@ -539,20 +542,19 @@ class PrioritizedEpisodeReplay:
             "tree": self._tree.tree.copy(),
             "generation": self._generation.copy(),
             "dims": np.array(self._dims if self._dims is not None else (-1, -1, -1, -1), np.int64),
-            "ep_length": np.array([e.length for e in eps], dtype=np.int64),  # type: ignore[union-attr]
-            "ep_colour_perm": (np.stack([e.colour_perm for e in eps]) if eps  # type: ignore[union-attr]
-                               else np.zeros((0, 2, C), np.int8)),
-            "ep_policy_ids": np.array([e.policy_ids for e in eps], np.int64).reshape(-1, 2),  # type: ignore[union-attr]
-            "ep_policy_versions": np.array([e.policy_versions for e in eps], np.int64).reshape(-1, 2),  # type: ignore[union-attr]
-            "ep_score": np.array([e.score for e in eps], np.int64),  # type: ignore[union-attr]
-            "ep_worker": np.array([e.worker for e in eps], np.int64),  # type: ignore[union-attr]
-            "ep_kind": np.array([e.kind for e in eps], dtype="<U2"),  # type: ignore[union-attr]
+            "ep_length": np.array([e.length for e in eps], dtype=np.int64),
+            "ep_colour_perm": (np.stack([e.colour_perm for e in eps]) if eps
+                               else np.zeros((0, *_COLOUR_PERM.shape({"C": C})), _COLOUR_PERM.dtype)),
+            "ep_policy_ids": np.array([e.policy_ids for e in eps], np.int64).reshape(-1, 2),
+            "ep_policy_versions": np.array([e.policy_versions for e in eps], np.int64).reshape(-1, 2),
+            "ep_score": np.array([e.score for e in eps], np.int64),
+            "ep_worker": np.array([e.worker for e in eps], np.int64),
+            "ep_kind": np.array([e.kind for e in eps], dtype="<U2"),
         }
-        trailing = {"obs": (2, packed_width(D)), "legal": (2, A), "action": (2,), "acting": (), "reward": (),
-                    "aux": (2, H), "aux_mask": (2, H), "logp_mu": ()}
-        for name, (_, dtype) in _EPISODE_ARRAYS.items():
-            state[f"ep_{name}"] = (np.concatenate([getattr(e, name) for e in eps]) if eps
-                                   else np.zeros((0, *trailing[name]), dtype))
+        empty = {"T": 0, "D": packed_width(D), "A": A, "H": H}  # stored obs are bit-packed
+        for spec in STEP_SPECS:
+            state[f"ep_{spec.name}"] = (np.concatenate([getattr(e, spec.name) for e in eps]) if eps
+                                        else np.zeros(spec.shape(empty), spec.dtype))
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -603,7 +605,9 @@ class PrioritizedEpisodeReplay:
         dims_arr = np.asarray(need("dims"), dtype=np.int64)
         if dims_arr.shape != (4,):
             raise ReplayStateError(f"replay state: dims must be (D, A, H, C), got shape {dims_arr.shape}")
-        dims = None if dims_arr[0] < 0 else tuple(int(x) for x in dims_arr)
+        dims: tuple[int, int, int, int] | None = None
+        if dims_arr[0] >= 0:
+            dims = (int(dims_arr[0]), int(dims_arr[1]), int(dims_arr[2]), int(dims_arr[3]))
         if size and dims is None:
             raise ReplayStateError(f"replay state: {size} episodes but no dims")
 
@@ -612,7 +616,7 @@ class PrioritizedEpisodeReplay:
         num_added, num_sampled = int(need("num_added")), int(need("num_sampled"))
         # All checks passed: commit.
         self._tree, self._generation, self._rng = tree, generation.copy(), rng
-        self._episodes, self._dims = episodes, dims  # type: ignore[assignment]
+        self._episodes, self._dims = episodes, dims
         self._size, self._ptr = size, ptr
         self._max_priority = max_priority
         self.num_added, self.num_sampled = num_added, num_sampled

@@ -1,10 +1,21 @@
-"""Shared test fixtures: small synthetic records with the shapes and dtypes of pbt.core."""
+"""Shared test fixtures: small synthetic records with the shapes and dtypes of pbt.core, and
+run directories as the runner writes them."""
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
+from typing import Any, Mapping
 
+import numpy as np
+import yaml
+
+from pbt.builder import env_dims, make_learner
+from pbt.checkpoint import CheckpointWriter
+from pbt.config import load_config, to_dict
 from pbt.core import Episode, EpisodeKind
+from pbt.pool_config import PoolConfig
+from pbt.schedule import Coordinator
+from pbt.snapshots import SnapshotStore
 
 
 def make_episode(T: int, obs_dim: int = 12, num_actions: int = 7, hand_size: int = 5,
@@ -44,3 +55,28 @@ def make_episode(T: int, obs_dim: int = 12, num_actions: int = 7, hand_size: int
         policy_versions=(int(rng.integers(100)), int(rng.integers(100))),
         score=int(rng.integers(26)), kind=kind, worker=int(rng.integers(4)),
     )
+
+
+def write_run(logdir: Path, config: Mapping[str, Any],
+              weights: Mapping[int, Mapping[str, Any]] | None = None) -> Path:
+    """A run directory as the runner lays it out (config.yaml, checkpoints/ckpt-000000000100/
+    with learner_<pid>, store and coordinator) holding untrained learners of `config` (a
+    `PoolConfig` as a dict); `weights[pid]` replaces policy pid's network."""
+    cfg = load_config(PoolConfig, dict(config))
+    logdir.mkdir(parents=True)
+    (logdir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    dims = env_dims(cfg)
+    store = SnapshotStore()
+    writer = CheckpointWriter(logdir / "checkpoints")
+    coord = Coordinator(cfg.population, cfg.flow, cfg.learner.batch_size, cfg.xp_batch_size)
+    with writer.begin("000000000100") as stage:
+        stage.save_state("coordinator", coord.state_dict())
+        for pid in cfg.population.policy_ids:
+            learner = make_learner(cfg, pid, dims)
+            if weights and pid in weights:
+                learner.net.load_state_dict(weights[pid])
+            store.put(learner.snapshot())
+            stage.save_state(f"learner_{pid}", learner.state_dict())
+        stage.save_state("store", store.state_dict())
+        stage.commit(config=to_dict(cfg), meta={"env_steps": 100})
+    return logdir

@@ -19,20 +19,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
 from hanabi_learning_environment import pyhanabi
+from helpers import write_run
 
 from agents.r2d2 import NetworkConfig, RecurrentQNet
 from envs.hanabi import HanabiConfig, HanabiVecEnv
 from launch import evaluate
-from pbt import analysis
-from pbt.builder import env_dims, make_learner
-from pbt.checkpoint import CheckpointWriter
+from pbt import analysis, report
 from pbt.config import load_config, to_dict
-from pbt.evaluation import PaddedStateNet, play_pairs
+from pbt.evaluation import play_pairs
+from pbt.policies import PaddedStateNet
 from pbt.pool_config import PoolConfig
-from pbt.schedule import Coordinator
-from pbt.snapshots import SnapshotStore
 
 # Eight lives on an 18-card deck: blind plays score, and games end both ways (bombed / out of cards).
 VARIANT = HanabiConfig(colors=3, ranks=3, hand_size=3, max_information_tokens=3, max_life_tokens=8)
@@ -316,33 +313,18 @@ TINY = {"runtime": "serial", "env": {**to_dict(VARIANT), "other_play": True},
         "replay": {"capacity": 16}}
 
 
-def write_run(logdir: Path, *, train_br: bool, n_members: int = 2, rules: dict | None = None,
-              env: dict | None = None, network: dict | None = None) -> Path:
-    """A run directory as the runner writes it (config.yaml, checkpoints/ckpt-*/ with
-    learner_<pid>, store, coordinator), with untrained learners; `rules[pid]` scripts one."""
+def scripted_run(logdir: Path, *, train_br: bool, n_members: int = 2, rules: dict | None = None,
+                 env: dict | None = None, network: dict | None = None) -> Path:
+    """A run directory (`helpers.write_run`) of untrained learners on TINY; `rules[pid]`
+    scripts one."""
     data = {**TINY, "population": {"n_members": n_members, "train_br": train_br}}
     if env:
         data["env"] = {**data["env"], **env}
     if network:
         data["network"] = {**data["network"], **network}
     cfg = load_config(PoolConfig, data)
-    logdir.mkdir(parents=True)
-    (logdir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
-    dims = env_dims(cfg)
-    store = SnapshotStore()
-    writer = CheckpointWriter(logdir / "checkpoints")
-    coord = Coordinator(cfg.population, cfg.flow, cfg.learner.batch_size, cfg.xp_batch_size)
-    with writer.begin("000000000100") as stage:
-        stage.save_state("coordinator", coord.state_dict())
-        for pid in cfg.population.policy_ids:
-            learner = make_learner(cfg, pid, dims)
-            if rules and pid in rules:
-                learner.net.load_state_dict(scripted_weights(rules[pid], cfg.network, cfg.env))
-            store.put(learner.snapshot())
-            stage.save_state(f"learner_{pid}", learner.state_dict())
-        stage.save_state("store", store.state_dict())
-        stage.commit(config=to_dict(cfg), meta={"env_steps": 100})
-    return logdir
+    weights = {pid: scripted_weights(rule, cfg.network, cfg.env) for pid, rule in (rules or {}).items()}
+    return write_run(logdir, data, weights)
 
 
 @pytest.fixture(scope="module")
@@ -350,11 +332,11 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("runs")
     return {
         # two pools with a BR each; the BRs are scripted so their games are known
-        "pool_a": write_run(root / "pool_a", train_br=True, rules={2: HINTER}),
-        "pool_b": write_run(root / "pool_b", train_br=True, rules={2: PLAY1},
+        "pool_a": scripted_run(root / "pool_a", train_br=True, rules={2: HINTER}),
+        "pool_b": scripted_run(root / "pool_b", train_br=True, rules={2: PLAY1},
                             network={"lstm_hidden": 12, "lstm_layers": 2}),
         # one run of two independent agents (no BR); a random and a scripted network
-        "indep": write_run(root / "indep", train_br=False, rules={1: DISCARD1}),
+        "indep": scripted_run(root / "indep", train_br=False, rules={1: DISCARD1}),
     }
 
 
@@ -404,12 +386,12 @@ def test_cli_end_to_end(runs, tmp_path, capsys):
 
 
 def test_agents_modes(runs):
-    _, _, members = evaluate.load_run(runs["pool_a"], "members")
+    _, _, members = report.load_run(runs["pool_a"], "members")
     assert [(a.label, a.role) for a in members] == [("member0", "member"), ("member1", "member")]
-    _, _, auto = evaluate.load_run(runs["indep"], "auto")
+    _, _, auto = report.load_run(runs["indep"], "auto")
     assert [a.policy_id for a in auto] == [0, 1]
-    with pytest.raises(evaluate.EvaluateError, match="trained no BR"):
-        evaluate.load_run(runs["indep"], "br")
+    with pytest.raises(report.EvaluateError, match="trained no BR"):
+        report.load_run(runs["indep"], "br")
 
 
 def _fails(argv: list[str], capsys) -> str:
@@ -427,7 +409,7 @@ def test_bad_inputs(runs, tmp_path, capsys):
     assert "no checkpoint found" in _fails(["--method", "m", str(tmp_path / "empty")], capsys)
     # a corrupted learner file: the checkpoint's sha256 check names it
     bad = tmp_path / "bad"
-    write_run(bad, train_br=True)
+    scripted_run(bad, train_br=True)
     ckpt = next((bad / "checkpoints").glob("ckpt-*"))
     blob = bytearray((ckpt / "learner_2.pt").read_bytes())
     blob[len(blob) // 2] ^= 0xFF
@@ -435,12 +417,12 @@ def test_bad_inputs(runs, tmp_path, capsys):
     msg = _fails(["--method", "m", str(bad)], capsys)
     assert "learner_2.pt" in msg and "corrupted" in msg
     # two runs of one method on different game variants
-    other = write_run(tmp_path / "other", train_br=True, env={"hide_last_action": True})
+    other = scripted_run(tmp_path / "other", train_br=True, env={"hide_last_action": True})
     msg = _fails(["--method", "m", str(runs["pool_a"]), str(other)], capsys)
     assert "env.hide_last_action = False vs True" in msg
     # Other-Play is a training device, not a variant: no complaint
-    op_off = write_run(tmp_path / "op_off", train_br=True, env={"other_play": False})
-    assert evaluate.load_method("m", [runs["pool_a"], op_off], "auto").agents[1].label == "op_off/br"
+    op_off = scripted_run(tmp_path / "op_off", train_br=True, env={"other_play": False})
+    assert report.load_method("m", [runs["pool_a"], op_off], "auto").agents[1].label == "op_off/br"
     # one run twice, or a run and one of its own checkpoints: not two trained agents
     ckpt_a = next((runs["pool_a"] / "checkpoints").glob("ckpt-*"))
     for dup in (runs["pool_a"], ckpt_a):

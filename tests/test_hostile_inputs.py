@@ -20,17 +20,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import make_episode
+from helpers import make_episode, write_run
 
 from envs.hanabi import HanabiVecEnv
 from launch import evaluate, hanabi_pool
 from pbt import preflight
 from pbt.builder import env_dims, make_learner
-from pbt.checkpoint import CheckpointWriter
-from pbt.config import ConfigError, load_config, parse_yaml, to_dict
+from pbt.config import ConfigError, load_config, parse_yaml
 from pbt.pool_config import PoolConfig
-from pbt.schedule import Coordinator
-from pbt.snapshots import SnapshotStore
 from replay.prioritized import PrioritizedEpisodeReplay, ReplayConfig
 
 REPO = Path(__file__).resolve().parent.parent
@@ -384,28 +381,10 @@ TINY = {"runtime": "serial", "env": {"colors": 2, "ranks": 2, "hand_size": 2, "m
         "replay": {"capacity": 16}, "population": {"n_members": 2, "train_br": True}}
 
 
-def write_run(logdir: Path, seed: int) -> Path:
-    """A run directory with one checkpoint of untrained learners (as the runner lays it out)."""
-    cfg = load_config(PoolConfig, {**TINY, "seed": seed})
-    dims = env_dims(cfg)
-    store = SnapshotStore()
-    writer = CheckpointWriter(logdir / "checkpoints")
-    coord = Coordinator(cfg.population, cfg.flow, cfg.learner.batch_size, cfg.xp_batch_size)
-    with writer.begin("000000000100") as stage:
-        stage.save_state("coordinator", coord.state_dict())
-        for pid in cfg.population.policy_ids:
-            learner = make_learner(cfg, pid, dims)
-            store.put(learner.snapshot())
-            stage.save_state(f"learner_{pid}", learner.state_dict())
-        stage.save_state("store", store.state_dict())
-        stage.commit(config=to_dict(cfg), meta={"env_steps": 100})
-    return logdir
-
-
 @pytest.fixture(scope="module")
 def two_runs(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("eval_runs")
-    return write_run(root / "a", seed=1), write_run(root / "b", seed=2)
+    return write_run(root / "a", {**TINY, "seed": 1}), write_run(root / "b", {**TINY, "seed": 2})
 
 
 def eval_refused(argv: list, capsys) -> str:

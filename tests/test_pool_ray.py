@@ -75,13 +75,13 @@ def smoke_run(cluster, tmp_path_factory):
 def test_two_worker_smoke_on_two_nodes(smoke_run):
     logdir, summary, watch = smoke_run
     assert len(set(watch.nodes.values())) == 2, f"workers not spread over both nodes: {watch.nodes}"
-    by_worker = summary["replay_episodes_by_worker"]
+    by_worker = summary.replay_episodes_by_worker
     assert by_worker.get(0, 0) > 0 and by_worker.get(1, 0) > 0, by_worker
-    assert all(u > 0 for u in summary["updates"].values()), summary["updates"]
+    assert all(u > 0 for u in summary.updates.values()), summary.updates
     # the BR's XP buffer holds games with every member, and the BR trained (its warm-up and
     # staleness rules need XP data with every member before its first update)
-    assert summary["br_xp_partners"].get(0, 0) > 0 and summary["br_xp_partners"].get(1, 0) > 0
-    assert summary["updates"][2] > 0
+    assert summary.br_xp_partners.get(0, 0) > 0 and summary.br_xp_partners.get(1, 0) > 0
+    assert summary.updates[2] > 0
     tags = read_scalars(logdir / "tb")
     missing = [t for t in REQUIRED_TAGS if t not in tags]
     assert not missing, f"missing TensorBoard tags: {missing}"
@@ -96,8 +96,8 @@ def test_resume_on_the_cluster_continues_counters(smoke_run, tmp_path):
     assert runner.coord.env_steps == before.meta["env_steps"]
     assert {str(k): v for k, v in runner.coord.updates.items()} == before.meta["updates"]
     after = runner.run()
-    assert after["env_steps"] >= before.meta["env_steps"] + 1600
-    assert all(after["updates"][p] > int(before.meta["updates"][str(p)]) for p in after["updates"])
+    assert after.env_steps >= before.meta["env_steps"] + 1600
+    assert all(after.updates[p] > int(before.meta["updates"][str(p)]) for p in after.updates)
 
 
 def test_killed_worker_learner_and_replay_are_restarted_or_rebuilt(cluster, tmp_path):
@@ -111,14 +111,14 @@ def test_killed_worker_learner_and_replay_are_restarted_or_rebuilt(cluster, tmp_
 
     def faults(r: RayRunner) -> None:
         if state["worker_killed_at"] is None and r.coord.env_steps > 3000:
-            os.kill(ray.get(r.workers[0].pid.remote()), signal.SIGKILL)
+            os.kill(ray.get(r.workers[0].process_id.remote()), signal.SIGKILL)
             state["worker_killed_at"] = r.coord.env_steps
         if (state["learner_killed_at"] is None and state["worker_killed_at"] is not None
                 and r.last_checkpoint is not None and r.coord.updates[1] > 0):
             ckpt = open_checkpoint(r.last_checkpoint)
             state["ckpt_updates"] = ckpt.load_state("learner_1")["num_updates"]
             state["version_before"] = ray.get(r.store.versions.remote())[1]
-            os.kill(ray.get(r.learners[1].pid.remote()), signal.SIGKILL)
+            os.kill(ray.get(r.learners[1].process_id.remote()), signal.SIGKILL)
             state["learner_killed_at"] = r.coord.env_steps
         if state["version_after"] is None and r.learner_rebuilds == 1:
             state["version_after"] = ray.get(r.store.versions.remote())[1]
@@ -126,20 +126,20 @@ def test_killed_worker_learner_and_replay_are_restarted_or_rebuilt(cluster, tmp_
                 and r.coord.env_steps > state["learner_killed_at"] + 2000):
             watch.active = False
             state["updates_at_replay_kill"] = r.coord.updates[0]
-            os.kill(ray.get(r.replays[0].pid.remote()), signal.SIGKILL)
+            os.kill(ray.get(r.replays[0].process_id.remote()), signal.SIGKILL)
             state["replay_killed_at"] = r.coord.env_steps
 
     runner.on_tick += [watch, faults]
     summary = runner.run()
     log = "\n".join(lines)
     assert state["worker_killed_at"] is not None and state["learner_killed_at"] is not None
-    assert summary["worker_restarts"] >= 1 and "rollout worker 0 died" in log
-    assert summary["env_steps"] >= 16000  # training continued to the budget
-    assert summary["replay_episodes_by_worker"].get(0, 0) > 0
+    assert summary.worker_restarts >= 1 and "rollout worker 0 died" in log
+    assert summary.env_steps >= 16000  # training continued to the budget
+    assert summary.replay_episodes_by_worker.get(0, 0) > 0
     # only what was killed was restarted or rebuilt: the replay's death made the calls of live
     # workers and learners fail, which must not be taken for their own deaths
-    assert summary["worker_restarts"] == 1 and len(re.findall(r"rollout worker \d+ died", log)) == 1, log
-    assert summary["learner_rebuilds"] == 1, log
+    assert summary.worker_restarts == 1 and len(re.findall(r"rollout worker \d+ died", log)) == 1, log
+    assert summary.learner_rebuilds == 1, log
     assert "learner member1 died" in log and "rebuilt from checkpoint" in log
     # the rebuilt learner is behind its predecessor's published versions, yet publishes newer
     # ones (the store keeps only newer versions; workers and peers key on them)
@@ -147,9 +147,9 @@ def test_killed_worker_learner_and_replay_are_restarted_or_rebuilt(cluster, tmp_
     # the rebuilt learner restarted from the checkpoint's counter (not from zero) and went on
     rebuilt = re.search(r"learner member1 died .*rebuilt from checkpoint \S+ at update (\d+)", log)
     assert rebuilt and int(rebuilt.group(1)) == state["ckpt_updates"], log
-    assert summary["updates"][1] > state["ckpt_updates"]
+    assert summary.updates[1] > state["ckpt_updates"]
     assert len(watch.added) > 3  # the monotonicity check ran until the replay was killed
     # the replay of member 0 was rebuilt from a checkpoint, and its learner went on training
     assert state["replay_killed_at"] is not None, log
     assert "replay of member0 died; rebuilt from checkpoint" in log
-    assert summary["updates"][0] > state["updates_at_replay_kill"]
+    assert summary.updates[0] > state["updates_at_replay_kill"]

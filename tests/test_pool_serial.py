@@ -129,3 +129,23 @@ def test_cpu_budget_stops_a_serial_run_and_survives_resume(tmp_path: Path):
     assert _run(run, 10**8, "budget.max_cpu_s=8", resume=True) == 0
     meta = open_checkpoint(latest_checkpoint(run)).meta
     assert 8.0 <= meta["cpu_s"] < 16.0 and meta["env_steps"] > steps
+
+
+def test_serial_run_returns_a_run_summary(tmp_path: Path):
+    from pbt.config import load_config
+    from pbt.pool_config import PoolConfig
+    from pbt.runner import RunSummary, SerialRunner
+
+    cfg = load_config(PoolConfig, SMOKE, overrides=[*FAST, "budget.total_env_steps=800",
+                                                     "flow.warmup_episodes=8"])
+    summary = SerialRunner(cfg, tmp_path / "run", log=lambda m: None).run()
+    assert isinstance(summary, RunSummary)
+    ckpt = open_checkpoint(summary.checkpoint)
+    assert summary.env_steps == ckpt.meta["env_steps"] >= 800
+    assert {str(k): v for k, v in summary.updates.items()} == ckpt.meta["updates"]
+    assert all(u > 0 for u in summary.updates.values()), summary.updates
+    assert "eval/xp_mean" in summary.eval
+    # what the buffers received: an XP game is in two buffers, an SP game in one
+    assert sum(summary.replay_episodes_by_worker.values()) > sum(summary.episodes_by_worker.values())
+    assert set(summary.br_xp_partners) == {0, 1}
+    assert (summary.worker_restarts, summary.learner_rebuilds, summary.replay_rebuilds) == (0, 0, 0)

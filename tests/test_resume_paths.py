@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
+import time
 import types
 from pathlib import Path
 
@@ -217,7 +218,8 @@ class _Clock:
 
 def test_rates_and_eval_schedule_after_resume(run: Path, monkeypatch):
     clock = _Clock(100.0)
-    fake = types.SimpleNamespace(monotonic=clock.monotonic)
+    # wall time is faked; CPU time (budget.max_cpu_s) stays the real one
+    fake = types.SimpleNamespace(monotonic=clock.monotonic, process_time=time.process_time)
     monkeypatch.setattr(pbt.runner, "time", fake)
     monkeypatch.setattr(pbt.metrics, "time", fake)
     cfg = _cfg("eval.every_env_steps=1000", "logging.tb_every_s=5", "logging.progress_every_s=2")

@@ -116,16 +116,3 @@ def test_run_requires_matches_and_snapshots():
         w.run(1)
     with pytest.raises(ValueError, match="names policy 5"):
         w.set_matches([Match((5, 5), "sp")])
-
-
-def test_play_one_game_per_slot_is_greedy_and_complete():
-    w = _worker(6, [Match((0, 0), "sp")], mode="greedy", policy_ids=(0, 1))
-    rec = w.play_one_game_per_slot((0, 1))
-    scores, lengths, moves = rec.scores, rec.lengths, rec.moves
-    assert scores.shape == (6,) and rec.bombed.shape == (6,) and (lengths > 0).all()
-    assert (scores[rec.bombed] == 0).all()  # HLE: bombing out zeroes the score
-    for g in range(6):
-        assert (moves[g, : lengths[g]] >= 0).all() and (moves[g, lengths[g]:] == -1).all()
-    # the worker still trains afterwards on fresh games
-    episodes, _ = w.run(30)
-    assert all(ep.policy_ids == (0, 0) for ep in episodes)

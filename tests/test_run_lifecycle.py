@@ -313,14 +313,16 @@ def test_manifest_entry_pointing_at_another_runs_file_is_refused(run, tmp_path, 
 
 # ray.get calls without a timeout, each with the reason it needs none.
 RAY_GET_EXEMPT = {
-    "LearnerActor.publish": "inside an actor: the driver's timeout on the call covers it",
-    "LearnerActor.train": "inside an actor: the driver's timeout on the call covers it",
+    "_ReplayProxy.sample": "inside a learner actor: the driver's timeout on its call covers it",
+    "_StoreProxy.put": "inside a learner actor: the driver's timeout on its call covers it",
+    "_StoreProxy.newer_than": "inside a learner actor: the driver's timeout on its call covers it",
     "RolloutActor.run": "inside an actor: the driver's timeout on the call covers it",
     "RolloutActor.flush": "inside an actor: the driver's timeout on the call covers it",
     "RayRunner._wait_placed": "refs that ray.wait returned ready",
     "RayRunner._handle": "a ref that ray.wait returned ready",
-    "RayRunner._dead": "refs that ray.wait returned ready",
+    "Supervisor.dead": "refs that ray.wait returned ready",
 }
+RAY_DRIVER_FILES = ("ray_runtime.py", "supervisor.py")
 
 
 def _ray_gets(tree: ast.Module) -> list[tuple[str, int, bool]]:
@@ -343,13 +345,18 @@ def _ray_gets(tree: ast.Module) -> list[tuple[str, int, bool]]:
 
 
 def test_every_ray_get_of_the_driver_has_a_timeout():
-    source = (REPO / "pbt" / "ray_runtime.py").read_text()
-    calls = _ray_gets(ast.parse(source))
-    assert len(calls) == source.count("ray.get("), "a ray.get call the AST walk did not see"
+    calls = []
+    for name in RAY_DRIVER_FILES:
+        source = (REPO / "pbt" / name).read_text()
+        found = _ray_gets(ast.parse(source))
+        assert len(found) == source.count("ray.get("), f"{name}: a ray.get call the AST walk did not see"
+        calls += found
     missing = [f"{where} (line {line})" for where, line, timed in calls
                if not timed and where not in RAY_GET_EXEMPT]
     assert not missing, f"ray.get without timeout=: {missing}"
     # the walk finds what it should: the finish/rebuild calls are seen, with their timeouts
     seen = {where for where, _, timed in calls if timed}
-    assert {"RayRunner.finish", "RayRunner._rebuild_learner", "RayRunner.learner_states",
-            "RayRunner.store_state"} <= seen
+    assert {"RayRunner.finish", "Supervisor.rebuild_learner", "Supervisor.wait_restarted",
+            "RayRunner.learner_states", "RayRunner.store_state"} <= seen
+    # every exemption still names a call that exists
+    assert set(RAY_GET_EXEMPT) <= {where for where, _, _ in calls}

@@ -2,7 +2,8 @@
 # envs/signal_game.py (docs/signal_game.md). Method `pool_br`: a pool of 2 members and a common
 # best response trained in cross-play with both (Algorithm 1), no diversity (alpha = 0; the JSD
 # is still computed and logged: trajedi.monitor). Same budget and settings as trajedi.yaml but
-# alpha. Boltzmann acting at the learner's temperature, as trajedi.yaml needs (mu close to pi).
+# alpha. Epsilon-greedy acting, as every configs/zsc method: under Boltzmann acting all methods
+# end on the reveal (RESULTS.md, ZSC pilots).
 name: zsc_pool_br
 runtime: serial
 game: signal

@@ -2,7 +2,8 @@
 # envs/signal_game.py (docs/signal_game.md). Method `trajedi`: pool_br.yaml plus the TrajeDi
 # term (alpha) with the reward guard on (learner.trajedi.guard, agents/guard.py): each member's
 # diversity weight shrinks while its own return is below its best so far (the guard's tolerance).
-# Boltzmann acting at the learner's temperature, so mu stays close to pi (importance weights).
+# Epsilon-greedy acting (as every configs/zsc method): TrajeDi's importance weights pi/mu are
+# truncated at 1 (is_clip) and stay usable on this 4-move game (RESULTS.md, ZSC pilots).
 name: zsc_trajedi
 runtime: serial
 game: signal

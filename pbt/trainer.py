@@ -1,0 +1,132 @@
+"""The learner step of one policy, written once for both runtimes.
+
+`PolicyTrainer.train(n)` runs up to n updates of one policy: sample its own SP and XP
+buffers, refresh the other members' snapshots (for the TrajeDi term, docs/design.md §8),
+update, hand the new priorities back, and publish a snapshot every `flow.publish_every`
+updates. `SerialRunner` calls it with the objects of its process; `LearnerActor` (Ray)
+calls it with proxies that forward `Replay` and `Store` calls to their actors. It imports
+no Ray, and it decides nothing about *when* to train: that is the coordinator's
+(`pbt.schedule.Coordinator`), to which the runtimes report the `TrainResult`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from pbt.builder import sample_key
+from pbt.core import Learner, Replay, Snapshot, Store
+from pbt.pool_config import PoolConfig
+
+
+@dataclass
+class TrainResult:
+    """What one `PolicyTrainer.train` call did; the runtimes hand it to the coordinator
+    (`Coordinator.record_update` / `settle`, `record_publish`) and the metrics."""
+
+    policy_id: int
+    """The policy trained."""
+    num_updates: int
+    """The learner's update count after the call (all updates since the run began)."""
+    updates: int
+    """Updates run by this call: the `n` asked, or fewer when the replay ran short."""
+    sampled: int
+    """Episodes drawn by this call: per update, SP batch size + XP batch size (0 without XP)."""
+    published: int | None
+    """Version of the last snapshot this call published; None when it published none."""
+    extras: dict[str, float] = field(default_factory=dict)
+    """The learner's scalars of the last update of the call (`R2D2Learner.update`'s keys,
+    priorities and flags left out); {} when the call ran no update."""
+    seconds: float = 0.0
+    """Wall seconds the call took."""
+
+
+def scalar_extras(extras: Mapping[str, Any]) -> dict[str, float]:
+    """The numeric scalars of a learner's extras, as floats (no arrays, no flags)."""
+    return {k: float(v) for k, v in extras.items()
+            if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)}
+
+
+class PolicyTrainer:
+    """Trains one policy from its own buffers; see the module docstring.
+
+    Published versions are the update count plus `version_offset`: a learner rebuilt from a
+    checkpoint is behind the versions its dead predecessor published, and versions must keep
+    increasing (the store, the workers and the peers' caches key on them; staleness subtracts
+    them). It stays 0 in the serial runtime.
+    """
+
+    def __init__(self, learner: Learner, replay: Replay, store: Store, *, n_members: int,
+                 publish_every: int, needs_members: bool):
+        """`needs_members`: the learner evaluates the other members' snapshots (TrajeDi term
+        or its monitor); otherwise it is given none and they are never fetched."""
+        if publish_every < 1:
+            raise ValueError(f"PolicyTrainer: publish_every must be >= 1, got {publish_every}")
+        self.learner = learner
+        self.replay = replay
+        self.store = store
+        self.n_members = n_members
+        self.publish_every = publish_every
+        self.needs_members = needs_members
+        self.version_offset = 0
+        self.members: dict[int, Snapshot] = {}  # the latest snapshot fetched of each member
+
+    @classmethod
+    def of(cls, cfg: PoolConfig, learner: Learner, replay: Replay, store: Store) -> PolicyTrainer:
+        """The trainer of `learner` in a run configured by `cfg`."""
+        n, tcfg = cfg.population.n_members, cfg.learner.trajedi
+        # what the learner evaluates members for (R2D2Learner.update): members only, n >= 2
+        needs = learner.policy_id < n and n >= 2 and (tcfg.alpha > 0.0 or tcfg.monitor)
+        return cls(learner, replay, store, n_members=n, publish_every=cfg.flow.publish_every,
+                   needs_members=needs)
+
+    @property
+    def policy_id(self) -> int:
+        return self.learner.policy_id
+
+    def set_version_floor(self, version: int) -> None:
+        """Publish versions >= `version` from now on."""
+        self.version_offset = max(0, int(version) - self.learner.num_updates)
+
+    def snapshot(self) -> Snapshot:
+        snap = self.learner.snapshot()
+        if self.version_offset:
+            snap = dataclasses.replace(snap, version=snap.version + self.version_offset)
+        return snap
+
+    def publish(self) -> int:
+        """Put a snapshot of the learner now into the store; the version the store holds."""
+        return self.store.put(self.snapshot())
+
+    def _member_snapshots(self) -> list[Snapshot]:
+        """The latest snapshot of every member, in member order ([] when not needed)."""
+        if not self.needs_members:
+            return []
+        held = {p: s.version for p, s in self.members.items()}
+        self.members.update(self.store.newer_than(held, list(range(self.n_members))))
+        return [self.members[i] for i in range(self.n_members) if i in self.members]
+
+    def train(self, n: int) -> TrainResult:
+        """Run up to `n` updates; stops early when the replay cannot fill a batch."""
+        t0 = time.perf_counter()
+        extras: dict[str, Any] = {}
+        sampled = done = 0
+        published: int | None = None
+        for _ in range(n):
+            batches = self.replay.sample()
+            if batches is None:  # too few episodes stored; the runtime asks again later
+                break
+            sp, xp = batches
+            extras = self.learner.update(sp, xp, self._member_snapshots())
+            self.replay.update_priorities(sample_key(sp), extras["sp_priorities"], sample_key(xp),
+                                          extras.get("xp_priorities"))
+            sampled += len(sp.indices) + (len(xp.indices) if xp is not None else 0)
+            done += 1
+            if self.learner.num_updates % self.publish_every == 0:
+                published = self.publish()
+        return TrainResult(self.policy_id, self.learner.num_updates, done, sampled, published,
+                           scalar_extras(extras), time.perf_counter() - t0)
