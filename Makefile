@@ -10,7 +10,8 @@ export CMAKE_POLICY_VERSION_MINIMUM := 3.5
 
 .PHONY: install run test test-all
 
-$(VENV)/.installed: pyproject.toml constraints.txt
+# The C backend of the Hanabi env is compiled by the install: its sources count too.
+$(VENV)/.installed: pyproject.toml constraints.txt setup.py envs/_hanabi_c_build.py envs/hanabi_step.c
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install -c constraints.txt -e ".[dev]"
 	touch $@

@@ -50,7 +50,7 @@ from typing import Any, Literal, Sequence
 
 import numpy as np
 
-from pbt.config import check
+from pbt.base.config import check
 
 __all__ = ["GuardState", "RewardGuard", "TrajediGuardConfig"]
 

@@ -10,7 +10,7 @@ the partner policy, only the learner's own seat trained, per
 Each batch's TD and aux terms are means over its trained seat-sequences
 (see agents/losses.py), so an SP and an XP batch of equal size weigh the
 same. The TrajeDi term (members only, alpha > 0) is the surrogate of
-pbt/trajedi.py on member i's SP episodes: log pi_j(a_t | tau_t) of every
+pbt/base/trajedi.py on member i's SP episodes: log pi_j(a_t | tau_t) of every
 member j on the acting seat's history, with pi_j = softmax over legal moves
 of Q_j / temperature; j = i is the live network (the same forward pass as the
 TD loss, so it carries the gradient), the others are their latest snapshots
@@ -48,8 +48,8 @@ import torch
 from agents.guard import RewardGuard, TrajediGuardConfig
 from agents.losses import aux_loss, double_q_bootstrap, n_step_targets, sequence_priorities, td_loss
 from agents.r2d2 import NetworkConfig, RecurrentQNet, StackedQNets, network_meta, policy_log_probs
-from pbt.config import check, to_dict
-from pbt.core import STEP_SPECS, Batch, Snapshot
+from pbt.base.config import check, to_dict
+from pbt.base.core import STEP_SPECS, Batch, Snapshot
 
 # Batches that arrive through Ray are read-only views into its object store; the learner
 # only reads them, so torch's warning about non-writable arrays does not apply.
@@ -58,7 +58,7 @@ warnings.filterwarnings("ignore", message="The given NumPy array is not writable
 
 @dataclass
 class TrajediConfig:
-    """The TrajeDi diversity term of a member's loss (pbt/trajedi.py, docs/design.md §2-§8)."""
+    """The TrajeDi diversity term of a member's loss (pbt/base/trajedi.py, docs/design.md §2-§8)."""
 
     alpha: float = 0.0
     """Weight of the TrajeDi surrogate in the loss (eq. 7's alpha); 0 turns the term off."""
@@ -233,7 +233,7 @@ class R2D2Learner:
         target_synced; with TrajeDi: trajedi_loss, jsd, jsd_tangent, is_mean,
         is_max, is_ess (after truncation), is_ess_unclipped (before),
         is_clipped_frac, log_ratio_mean and log_ratio_max (of log pi_hat(tau) /
-        pi_i(tau); see `pbt.trajedi.trajedi_surrogate`); with the reward guard on
+        pi_i(tau); see `pbt.base.trajedi.trajedi_surrogate`); with the reward guard on
         (`TrajediConfig.guard`) and an SP batch: alpha_eff (the weight used), guard_slack,
         guard_lambda, guard_reference, guard_estimate (agents/guard.py); "sp_priorities" /
         "xp_priorities" ([B] float64 numpy) for each batch given.
@@ -498,7 +498,7 @@ class R2D2Learner:
     def _trajedi_term(self, dev: dict[str, torch.Tensor], seqs: _Seqs, q: torch.Tensor,
                       members: Sequence[Snapshot]) -> tuple[torch.Tensor, dict[str, Any]]:
         """The surrogate on the SP batch whose device arrays are `dev` (`_device_arrays`)."""
-        from pbt.trajedi import trajedi_surrogate
+        from pbt.base.trajedi import trajedi_surrogate
 
         tc = self.cfg.trajedi
         acting = dev["acting"].to(torch.int64)  # [B, T]

@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from pbt.config import check, from_dict
-from pbt.core import Snapshot
+from pbt.base.config import check, from_dict
+from pbt.base.core import Snapshot
 
 ILLEGAL_Q = -1e9
 """Q-value written into illegal moves (finite, so 0 * ILLEGAL_Q is 0, not NaN)."""
@@ -239,7 +239,7 @@ class StackedQNets:
 
 def network_meta(net: RecurrentQNet) -> dict[str, Any]:
     """What `network_from_snapshot` needs to rebuild `net` (plain data, rides in Snapshot.meta)."""
-    from pbt.config import to_dict
+    from pbt.base.config import to_dict
 
     return {"obs_dim": net.obs_dim, "num_actions": net.num_actions, "hand_size": net.hand_size,
             "net_cfg": to_dict(net.cfg)}

@@ -33,7 +33,7 @@ import torch
 from torch import Tensor
 
 from envs.toys import ToyGame
-from pbt.trajedi import divergence_terms, trajedi_surrogate
+from pbt.base.trajedi import divergence_terms, trajedi_surrogate
 
 __all__ = [
     "TableSpec",
@@ -273,7 +273,7 @@ def population_trajedi_loss(step: Tensor, idx: Tensor, mask: Tensor, gamma: floa
                             member_weight: Tensor | None = None,
                             ) -> tuple[Tensor, dict[str, Tensor]]:
     """Sum over G populations and their n members of member i's TrajeDi surrogate on its own
-    sampled trajectories (`pbt.trajedi.trajedi_surrogate` with ``member=i``), in one call.
+    sampled trajectories (`pbt.base.trajedi.trajedi_surrogate` with ``member=i``), in one call.
 
     The surrogate is a sum of per-trajectory terms (each uses only that trajectory's n
     log-probability rows), so member i's B trajectories of every population are stacked along

@@ -31,7 +31,7 @@ import torch
 
 from agents.learner import LearnerConfig, R2D2Learner, TrajediConfig
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, select_actions
-from pbt.core import Episode
+from pbt.base.core import Episode
 from replay.collate import collate
 
 OBS_DIM, NUM_ACTIONS, HAND = 658, 21, 5

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbt.core import Episode
+from pbt.base.core import Episode
 from replay import PrioritizedEpisodeReplay, ReplayConfig, collate
 
 D, A, H, C = 658, 21, 5, 5

@@ -27,7 +27,7 @@ from pathlib import Path
 import ray
 from ray.cluster_utils import Cluster
 
-from pbt.config import load_config
+from pbt.base.config import load_config
 from pbt.pool_config import PoolConfig
 from pbt.ray_runtime import RayRunner
 

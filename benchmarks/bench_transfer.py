@@ -30,8 +30,8 @@ ROOT = Path(__file__).resolve().parent.parent
 def _setup(config: Path, games: int, worker_id: int = 0):
     import torch
 
+    from pbt.base.config import load_config
     from pbt.builder import env_dims, make_buffers, make_learner, make_worker
-    from pbt.config import load_config
     from pbt.pool_config import PoolConfig
     from pbt.schedule import Coordinator
 
@@ -77,7 +77,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=15.0, help="per scaling measurement")
     args = p.parse_args()
 
-    from pbt.core import EpisodeBatch, destinations
+    from pbt.base.core import EpisodeBatch, destinations
 
     _, worker, fresh = _setup(args.config, args.games)
     t0 = time.perf_counter()

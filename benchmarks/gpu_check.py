@@ -45,8 +45,8 @@ from bench_learner import HAND, NUM_ACTIONS, OBS_DIM, acting_rate, synthetic_epi
 from agents.learner import LearnerConfig, R2D2Learner, TrajediConfig  # noqa: E402
 from agents.r2d2 import ExplorationConfig, NetworkConfig  # noqa: E402
 from envs.hanabi import HanabiConfig  # noqa: E402
-from pbt.config import load_config  # noqa: E402
-from pbt.core import Match  # noqa: E402
+from pbt.base.config import load_config  # noqa: E402
+from pbt.base.core import Match  # noqa: E402
 from pbt.pool_config import PoolConfig  # noqa: E402
 from pbt.preflight import check_run  # noqa: E402
 from pbt.rollout import RolloutWorker  # noqa: E402

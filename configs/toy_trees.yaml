@@ -1,6 +1,6 @@
 # Figure 3 (section 5.1): TrajeDi on the two trees of Figure 2.
 # Values only; every key is documented in launch/toy_trees.py (ToyTreesConfig), e.g.
-#   python -c "from pbt.config import describe; from launch.toy_trees import ToyTreesConfig; print(describe(ToyTreesConfig))"
+#   python -c "from pbt.base.config import describe; from launch.toy_trees import ToyTreesConfig; print(describe(ToyTreesConfig))"
 # Run: python launch/toy_trees.py  (about 2-4 minutes on 2 cores)
 
 trees: [complete, incomplete]

@@ -17,7 +17,7 @@ from typing import Any, Literal, Mapping, Union
 from envs.hanabi import HanabiConfig, HanabiVecEnv
 from envs.signal_game import SignalGameConfig, SignalGameVecEnv
 from envs.vec_env import VecEnv
-from pbt.config import ConfigError, from_dict
+from pbt.base.config import ConfigError, from_dict
 
 Game = Literal["hanabi", "signal"]
 EnvConfig = Union[HanabiConfig, SignalGameConfig]

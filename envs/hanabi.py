@@ -1,12 +1,21 @@
 """Batched two-player Hanabi over the Hanabi Learning Environment (HLE), numpy in and out.
 
-`HanabiVecEnv` steps N independent games together. Each game is an HLE
-``HanabiState`` driven through pyhanabi's cffi ``lib`` directly (the
-``rl_env`` wrapper builds Python dicts per move and is ~10x slower); the
-canonical observation of both seats is parsed from HLE's bit string with one
-``memmove`` per seat, and everything else (legal moves, aux labels, Other-Play
-renaming, hiding the last action) is computed from those bits with numpy over
-all games at once.
+`HanabiVecEnv` steps N independent games together, each an HLE ``HanabiState``.
+Two backends do the stepping, chosen by `HanabiConfig.backend`; their outputs
+are identical (tests/test_hanabi_env.py runs them side by side):
+
+- ``"c"`` (the default): `envs._hanabi_c`, a cffi extension compiled at install
+  time from envs/hanabi_step.c. Per step one call checks and applies all N
+  moves, deals and auto-resets; after the Other-Play draws (numpy) a second
+  writes both seats' canonical encodings (its own writer of HLE's layout,
+  renamed by Other-Play), legal masks and aux labels straight into the output
+  arrays: no Python per game. See docs/hanabi_c.md.
+- ``"python"``: the reference. Each game is driven through pyhanabi's cffi
+  ``lib`` directly (the ``rl_env`` wrapper builds Python dicts per move and is
+  ~10x slower); the canonical observation of both seats is parsed from HLE's
+  bit string with one ``memmove`` per seat, and everything else (legal moves,
+  aux labels, Other-Play renaming, hiding the last action) is computed from
+  those bits with numpy over all games at once.
 
 Usage (a random legal policy)::
 
@@ -45,14 +54,22 @@ live; they are re-exported here). This module imports neither torch nor ray.
 
 from __future__ import annotations
 
+import hashlib
+import importlib
+import importlib.machinery
+import importlib.util
+import sys
 from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Literal
 
 import numpy as np
 from hanabi_learning_environment import pyhanabi
 
 from envs.hanabi_layout import EncodingLayout, all_permutations
 from envs.vec_env import IllegalActionError, StepOutput, check_actions
-from pbt.config import check
+from pbt.base.config import check
 
 ffi = pyhanabi.ffi
 lib = pyhanabi.lib
@@ -86,8 +103,14 @@ class HanabiConfig:
     colour permutation applied to its observations, legal moves and colour hints."""
     hide_last_action: bool = False
     """Zero the last-action section of both seats' encodings."""
+    backend: Literal["c", "python"] = "c"
+    """How `HanabiVecEnv` steps the games: "c", the compiled batched step (envs/hanabi_step.c,
+    built by the install; an error says how to build it if missing), or "python", the
+    pure-Python reference (pyhanabi calls per game). Outputs are identical; "c" is faster."""
 
     def __post_init__(self) -> None:
+        check(self.backend in ("c", "python"), "backend",
+              f"must be 'c' or 'python', got {self.backend!r}")
         check(self.players == 2, "players",
               f"only two-player Hanabi is supported, got players={self.players}")
         check(1 <= self.colors <= 5, "colors", f"must be in 1..5, got {self.colors}")
@@ -101,6 +124,73 @@ class HanabiConfig:
         check(deck >= self.players * self.hand_size, "hand_size",
               f"a deck of {deck} cards ({self.colors} colours x {self.ranks} ranks) cannot deal "
               f"{self.players} hands of {self.hand_size}")
+
+
+_C_EXT: ModuleType | None = None       # envs._hanabi_c once loaded and bound to pyhanabi's lib
+_HERE = Path(__file__).resolve().parent
+_BUILD_HINT = ('with `make install` (or `.venv/bin/pip install -c constraints.txt -e ".[dev]"`), '
+               'or set env.backend: python')
+
+
+def _installed_extension() -> Path | None:
+    """A compiled envs/_hanabi_c in another ``envs`` folder on sys.path: the installed
+    package's, when a checkout without the build comes first on the path (``ray job submit
+    --working-dir .`` does that: the upload leaves out git-ignored files)."""
+    for entry in sys.path:
+        folder = Path(entry or ".").resolve() / "envs"
+        if folder == _HERE:
+            continue
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+            path = folder / f"_hanabi_c{suffix}"
+            if path.is_file():
+                return path
+    return None
+
+
+def _import_extension() -> ModuleType:
+    try:
+        return importlib.import_module("envs._hanabi_c")
+    except ImportError as err:
+        path = _installed_extension()
+        spec = importlib.util.spec_from_file_location("envs._hanabi_c", path) if path else None
+        if spec is None or spec.loader is None:
+            raise RuntimeError(f"HanabiVecEnv: backend 'c' needs the compiled extension "
+                               f"envs._hanabi_c, which is not built ({err}); build it "
+                               f"{_BUILD_HINT}") from None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules["envs._hanabi_c"] = module
+        return module
+
+
+def _source_digest() -> str | None:
+    """envs/_hanabi_c_build.py's `source_digest` of the sources next to this file (None where
+    they are not: an installed package ships no C source)."""
+    h = hashlib.sha256()
+    try:
+        for name in ("hanabi_step.c", "_hanabi_c_build.py"):
+            h.update((_HERE / name).read_bytes())
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
+def _c_extension() -> ModuleType:
+    """`envs._hanabi_c`, its HLE function pointers bound to the libpyhanabi pyhanabi loaded."""
+    global _C_EXT
+    if _C_EXT is None:
+        ext = _import_extension()
+        built, here = ext.ffi.string(ext.lib.hb_source_digest()).decode(), _source_digest()
+        if here is not None and built != here:
+            raise RuntimeError(f"HanabiVecEnv: envs._hanabi_c ({ext.__file__}) was built from "
+                               f"other sources than envs/hanabi_step.c and "
+                               f"envs/_hanabi_c_build.py here; rebuild it {_BUILD_HINT}")
+        names = ext.ffi.string(ext.lib.hb_function_names()).decode().split()
+        addrs = [int(ffi.cast("uintptr_t", ffi.addressof(lib, name))) for name in names]
+        if ext.lib.hb_bind(ext.ffi.new("uint64_t[]", addrs), len(addrs)) != 0:
+            raise RuntimeError("HanabiVecEnv: envs._hanabi_c could not bind pyhanabi's functions")
+        _C_EXT = ext
+    return _C_EXT
 
 
 def _rank_counts(num_ranks: int) -> tuple[int, ...]:
@@ -129,7 +219,7 @@ class HanabiVecEnv:
     ``num_actions`` (A = num_moves + 1), ``noop`` (A - 1), ``hand_size`` (H),
     ``num_colors`` (C), ``num_ranks``, ``max_score`` (C * ranks), ``layout``
     (`EncodingLayout`), ``game_seeds`` ([N] HLE seed of each game's deck),
-    ``params`` (HLE parameters without seed).
+    ``params`` (HLE parameters without seed), ``backend`` ("c" or "python").
     """
 
     def __init__(self, cfg: HanabiConfig, num_games: int, seed: int):
@@ -142,6 +232,8 @@ class HanabiVecEnv:
             raise ValueError(f"HanabiVecEnv: seed must be an int >= 0, got {seed!r}")
         if not (pyhanabi.cdef_loaded() and pyhanabi.lib_loaded()):
             raise RuntimeError("HanabiVecEnv: pyhanabi could not load libpyhanabi / pyhanabi.h")
+        self.backend = cfg.backend
+        self._cext = _c_extension() if cfg.backend == "c" else None    # fail before any work
         self.cfg = cfg
         self.num_games = N = int(num_games)
         self.params = hle_params(cfg)
@@ -170,7 +262,7 @@ class HanabiVecEnv:
                                f"{self._encoder_obj.shape()}")
         self.num_colors, self.num_ranks, self.hand_size = C, R, H
         self.num_moves = M = game0.max_moves()
-        self.num_actions = A = M + 1
+        self.num_actions = M + 1
         self.noop = M
         self.max_score = C * R
         self._build_move_tables()
@@ -180,6 +272,17 @@ class HanabiVecEnv:
         self._obs_src = np.stack([self.layout.colour_source_index(p) for p in self._perms])
         self._act_to_true = np.stack([self._seat_to_true_moves(p) for p in self._perms])
         self._perm_id = np.zeros((N, 2), dtype=np.int64)                         # [N, 2]
+        self._acting = np.zeros(N, dtype=np.int64)
+        self._legal: np.ndarray | None = None            # [N, 2, A] of the last output
+        self._arange = np.arange(N)
+        self._closed = False
+        if self._cext is not None:
+            self._init_c()
+        else:
+            self._init_python()
+
+    def _init_python(self) -> None:
+        N, D, A = self.num_games, self.obs_dim, self.num_actions
         # Flat gather indices of each (game, seat): into the [N, 2, 2D] byte scratch (bit j
         # of the encoding is byte 2j) and into the [N, 2, A] true-frame legal mask.
         row = np.arange(2 * N, dtype=np.intp).reshape(N, 2, 1)
@@ -195,11 +298,52 @@ class HanabiVecEnv:
         self._scratch = np.zeros((N, 2, 2 * D), dtype=np.uint8)   # [N, 2, 2D] ASCII bytes
         base = ffi.cast("char *", self._scratch.ctypes.data)
         self._dst = [(base + (2 * g) * 2 * D, base + (2 * g + 1) * 2 * D) for g in range(N)]
-        self._acting = np.zeros(N, dtype=np.int64)
         self._score = [0] * N                            # running HLE score per game
-        self._legal: np.ndarray | None = None            # [N, 2, A] of the last output
-        self._arange = np.arange(N)
-        self._closed = False
+
+    def _init_c(self) -> None:
+        """The extension's env: it copies every table, and owns the N HLE states."""
+        c = self._cext
+        assert c is not None
+        cffi_c, lay, N = c.ffi, self.layout, self.num_games
+        R = self.num_ranks
+        dims = cffi_c.new("hb_dims *", {
+            "num_games": N, "num_moves": self.num_moves, "hand_size": self.hand_size,
+            "colors": self.num_colors, "ranks": R, "dim": self.obs_dim,
+            "board": lay.board.start, "fireworks": lay.fireworks.start,
+            "info": lay.information_tokens.start, "life": lay.life_tokens.start,
+            "discards": lay.discards.start, "last_action": lay.last_action.start,
+            "knowledge": lay.card_knowledge.start, "last_action_stop": lay.last_action.stop,
+            "deck_bits": lay.max_deck_size - 2 * self.hand_size,
+            "max_info": lay.max_information_tokens, "max_life": lay.max_life_tokens,
+            "rank_counts": list(lay.rank_counts) + [0] * (5 - R),
+            "hide_last_action": int(self.cfg.hide_last_action), "num_perms": len(self._perms)})
+
+        def address(ptr) -> int:
+            return int(ffi.cast("uintptr_t", ptr))
+
+        games = np.array([address(g.game) for g in self._cgames], dtype=np.uint64)       # [N]
+        moves = np.array([address(m.move) for m in self._moves], dtype=np.uint64)        # [M]
+        uid_table = np.concatenate([self._play_uids, self._discard_uids, self._colour_uids,
+                                    self._rank_uids]).astype(np.int32)           # [2H + C + R]
+        obs_src = np.ascontiguousarray(self._obs_src, dtype=np.int32)             # [P, D]
+        act_src = np.ascontiguousarray(self._act_to_true, dtype=np.int32)        # [P, A]
+        buf = cffi_c.from_buffer
+        env = c.lib.hb_env_new(dims, buf("uint64_t[]", games), buf("uint64_t[]", moves),
+                               buf("int32_t[]", uid_table), buf("int32_t[]", obs_src),
+                               buf("int32_t[]", act_src))
+        if env == cffi_c.NULL:
+            raise RuntimeError("HanabiVecEnv: envs._hanabi_c could not create its env")
+        self._cenv = cffi_c.gc(env, c.lib.hb_env_free)
+        # Arrays the kernels read and write in place on every call (buffers made once):
+        # the env's own copy of the legal masks, written next to the caller's; the seat to
+        # move; each game's colour permutations, copied out per step (numpy's fancy-index
+        # gather from self._perms costs ~0.1 us a game).
+        self._legal_keep = np.zeros((N, 2, self.num_actions), dtype=bool)       # [N, 2, A]
+        self._acting = np.zeros(N, dtype=np.int8)                                # [N]
+        self._colour_perm = np.repeat(self._perms[:1], 2 * N, axis=0).reshape(N, 2, -1)
+        self._perm_buf = buf("int64_t[]", self._perm_id)
+        self._keep_buf = buf("uint8_t[]", self._legal_keep)
+        self._acting_buf = buf("int8_t[]", self._acting)
 
     # ------------------------------------------------------------------ moves
 
@@ -282,6 +426,14 @@ class HanabiVecEnv:
         """A copy of game ``game``'s current HLE state (for tests and debugging)."""
         if not 0 <= game < self.num_games:
             raise IndexError(f"hle_state: game must be in [0, {self.num_games}), got {game}")
+        if self._closed:
+            raise RuntimeError("hle_state: the env is closed")
+        if self._cext is not None:
+            if not self._cext.lib.hb_is_live(self._cenv, game):
+                raise RuntimeError("hle_state: call reset() first")
+            state = ffi.cast("pyhanabi_state_t *",
+                             self._cext.lib.hb_state_address(self._cenv, game))
+            return pyhanabi.HanabiState(None, state)
         if not self._live[game]:
             raise RuntimeError("hle_state: call reset() first")
         return pyhanabi.HanabiState(None, self._states[game])
@@ -306,8 +458,11 @@ class HanabiVecEnv:
             true_seat = self._rng.integers(0, 2, size=k)
             ids[np.arange(k), 1 - true_seat] = self._rng.integers(0, len(self._perms), size=k)
         self._perm_id[games] = ids
-        self._obs_index[games] = self._obs_base[games] + 2 * self._obs_src[ids]
-        self._act_index[games] = self._act_base[games] + self._act_to_true[ids]
+        if self._cext is not None:
+            self._colour_perm[games] = self._perms[ids]
+        else:
+            self._obs_index[games] = self._obs_base[games] + 2 * self._obs_src[ids]
+            self._act_index[games] = self._act_base[games] + self._act_to_true[ids]
 
     def _encode(self, g: int) -> None:
         """Both seats' encodings of game g into the scratch, checking the text's length
@@ -332,6 +487,12 @@ class HanabiVecEnv:
         if self._closed:
             raise RuntimeError("HanabiVecEnv.reset: the env is closed")
         N = self.num_games
+        if self._cext is not None:
+            self._cext.lib.hb_reset(self._cenv, self._acting_buf)
+            self._draw_perms(self._arange)
+            return self._observe_c(np.zeros(N, np.float32), np.zeros(N, bool),
+                                   np.zeros(N, np.int32), self._colour_perm.copy(),
+                                   np.zeros(N, bool))
         for g in range(N):
             self._new_game(g)
             self._encode(g)
@@ -353,15 +514,63 @@ class HanabiVecEnv:
             raise RuntimeError("HanabiVecEnv.step: the env is closed")
         if self._legal is None:
             raise RuntimeError("HanabiVecEnv.step: call reset() first")
-        N, ar = self.num_games, self._arange
         act = self._check_actions(actions)                                 # [N, 2] int64
-        acting = self._acting
+        if self._cext is not None:
+            return self._step_c(act)
+        ar, acting = self._arange, self._acting
         chosen = act[ar, acting]                                           # [N]
         ok = self._legal[ar, acting, chosen] & (act[ar, 1 - acting] == self.noop)
         if not ok.all():
             raise self._illegal(act, int(np.flatnonzero(~ok)[0]))
         uids = self._act_to_true[self._perm_id[ar, acting], chosen].tolist()  # true-frame uids
+        return self._step_python(uids)
 
+    def _step_c(self, act: np.ndarray) -> StepOutput:
+        """The kernel checks legality, renames to true colours and applies, all in C."""
+        N, c = self.num_games, self._cext
+        assert c is not None
+        buf = c.ffi.from_buffer
+        act = np.ascontiguousarray(act)
+        final_perm = self._colour_perm.copy()                              # [N, 2, C]
+        reward = np.empty(N, dtype=np.float32)
+        done = np.empty(N, dtype=bool)
+        score = np.empty(N, dtype=np.int32)
+        bombed = np.empty(N, dtype=bool)
+        finished = c.lib.hb_apply(self._cenv, buf("int64_t[]", act), self._perm_buf,
+                                  self._keep_buf, buf("float[]", reward), buf("uint8_t[]", done),
+                                  buf("int32_t[]", score), buf("uint8_t[]", bombed),
+                                  self._acting_buf)
+        if finished < 0:                    # nothing was applied
+            raise self._illegal(act, -finished - 1)
+        if finished:
+            # Drawn for the new games before they are encoded, as the Python backend does.
+            self._draw_perms(np.flatnonzero(done))
+        return self._observe_c(reward, done, score, final_perm, bombed)
+
+    def _observe_c(self, reward: np.ndarray, done: np.ndarray, score: np.ndarray,
+                   final_perm: np.ndarray, bombed: np.ndarray) -> StepOutput:
+        """The kernel's encodings, legal masks and aux labels of every game, in fresh arrays."""
+        N, H, c = self.num_games, self.hand_size, self._cext
+        assert c is not None
+        buf = c.ffi.from_buffer
+        obs = np.empty((N, 2, self.obs_dim), dtype=np.uint8)
+        legal = np.empty((N, 2, self.num_actions), dtype=bool)
+        aux = np.empty((N, 2, H), dtype=np.int8)
+        aux_mask = np.empty((N, 2, H), dtype=bool)
+        rc = c.lib.hb_observe(self._cenv, self._acting_buf, self._perm_buf,
+                              buf("uint8_t[]", obs), buf("uint8_t[]", legal), self._keep_buf,
+                              buf("int8_t[]", aux), buf("uint8_t[]", aux_mask))
+        if rc != 0:
+            raise RuntimeError(f"HanabiVecEnv: envs._hanabi_c: bad permutation id in game "
+                               f"{-rc - 1}")
+        self._legal = self._legal_keep
+        return StepOutput(
+            obs=obs, legal=legal, acting=self._acting.copy(), reward=reward, done=done,
+            score=score, aux=aux, aux_mask=aux_mask, colour_perm=self._colour_perm.copy(),
+            final_colour_perm=final_perm, bombed=bombed)
+
+    def _step_python(self, uids: list[int]) -> StepOutput:
+        N = self.num_games
         prev_score = np.array(self._score, dtype=np.int64)
         final_perm = self._perms[self._perm_id]                            # [N, 2, C]
         done: list[int] = []
@@ -428,6 +637,7 @@ class HanabiVecEnv:
     def _illegal(self, act: np.ndarray, g: int) -> IllegalActionError:
         s = int(self._acting[g])
         a, other = int(act[g, s]), int(act[g, 1 - s])
+        assert self._legal is not None                  # step checked it
         legal = [self._names[i] for i in np.flatnonzero(self._legal[g, s])]
         if other != self.noop:
             return IllegalActionError(
@@ -494,6 +704,10 @@ class HanabiVecEnv:
             return
         self._closed = True
         self._legal = None
+        cenv = getattr(self, "_cenv", None)
+        if cenv is not None and self._cext is not None:
+            self._cext.ffi.release(cenv)       # hb_env_free: the states, before their moves go
+            self._cenv = None
         for g, st in enumerate(getattr(self, "_states", [])):
             if self._live[g]:
                 lib.DeleteState(st)

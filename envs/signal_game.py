@@ -94,7 +94,7 @@ import numpy as np
 
 from envs.hanabi_layout import all_permutations
 from envs.vec_env import IllegalActionError, StepOutput, check_actions
-from pbt.config import check
+from pbt.base.config import check
 
 _AUX_IS, _AUX_NOT = 0, 2
 

@@ -63,7 +63,10 @@ def final_scalar(run: Path, tag: str) -> float | None:
     """The last value of a TensorBoard scalar of a run, or None when it was never logged."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    acc = EventAccumulator(str(run / "tb"), size_guidance={"scalars": 0})
+    sys.path.insert(0, str(REPO))
+    from pbt.base import layout
+
+    acc = EventAccumulator(str(layout.RunLayout(run).tb), size_guidance={"scalars": 0})
     acc.Reload()
     if tag not in acc.Tags().get("scalars", []):
         return None

@@ -55,8 +55,8 @@ if __package__ in (None, ""):  # run as a script: make the repo importable
 import torch  # noqa: E402
 
 from pbt import analysis  # noqa: E402
+from pbt.base.config import ConfigError  # noqa: E402
 from pbt.checkpoint import CheckpointError  # noqa: E402
-from pbt.config import ConfigError  # noqa: E402
 from pbt.evaluation import MAX_SEED  # noqa: E402
 from pbt.preflight import InputError, check_writable_dir  # noqa: E402
 from pbt.report import (  # noqa: E402

@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+from pbt.base import layout
+from pbt.base.config import ConfigError, describe, load_config, load_yaml
 from pbt.checkpoint import (
     MANIFEST,
     CheckpointError,
@@ -37,13 +39,12 @@ from pbt.checkpoint import (
     resume_checkpoint,
     run_dir_holder,
 )
-from pbt.config import ConfigError, describe, load_config, load_yaml
 from pbt.placement import PlacementError
 from pbt.pool_config import PoolConfig
 from pbt.preflight import InputError, check_run, check_writable_dir
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "local.yaml"
-CHECKPOINTS = "checkpoints"  # <logdir>/checkpoints/ckpt-*: the layout pbt.runner writes
+CHECKPOINTS = layout.CHECKPOINTS_DIR  # <logdir>/checkpoints/ckpt-*
 
 
 def resumed_checkpoint(resume: Path) -> Path:

@@ -63,7 +63,7 @@ from agents.tabular import (  # noqa: E402
 )
 from envs.toys import check_payoff, matrix_game  # noqa: E402
 from launch import toy_common  # noqa: E402
-from pbt.config import ConfigError, check  # noqa: E402
+from pbt.base.config import ConfigError, check  # noqa: E402
 
 SCHEMES = ("trajedi_br", "pool_br", "individual")
 
@@ -188,7 +188,7 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
     R, n = cfg.num_runs, cfg.population_size
     gen = torch.Generator().manual_seed(cfg.seed)
     # Policies per scheme: [R, n + 1, I, A] for the populations (index n is the BR, as
-    # pbt.core.br_id), [R, 1, I, A] for the individual agents.
+    # pbt.base.core.br_id), [R, 1, I, A] for the individual agents.
     sizes = {"trajedi_br": n + 1, "pool_br": n + 1, "individual": 1}
     logits = {s: torch.nn.Parameter(init_logits(game, (R, sizes[s]), "random",
                                                 sigma=cfg.init_sigma, generator=gen))

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Sequence, TypeVar
 
-from pbt.config import ConfigError, check, load_config, to_dict
+from pbt.base.config import ConfigError, check, load_config, to_dict
 
 C = TypeVar("C")
 

@@ -65,8 +65,8 @@ from agents.tabular import (  # noqa: E402
 )
 from envs.toys import ToyGame, complete_tree, incomplete_tree  # noqa: E402
 from launch import toy_common  # noqa: E402
-from pbt.config import check  # noqa: E402
-from pbt.trajedi import jsd_gamma_exact  # noqa: E402
+from pbt.base.config import check  # noqa: E402
+from pbt.base.trajedi import jsd_gamma_exact  # noqa: E402
 
 _EST_SEED = {"tangent": 17, "exact": 29}  # sampling-stream offsets (hash() is salted per process)
 SETTINGS = ("baseline_random", "baseline_entropic", "trajedi_random", "trajedi_entropic")

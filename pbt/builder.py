@@ -16,7 +16,7 @@ import numpy as np
 
 from agents.learner import R2D2Learner
 from envs.factory import make_vec_env
-from pbt.core import Batch, Episode, EpisodeBatch, EpisodeKind
+from pbt.base.core import Batch, Episode, EpisodeBatch, EpisodeKind
 from pbt.pool_config import PoolConfig
 from pbt.rollout import RolloutWorker
 from replay.prioritized import PrioritizedEpisodeReplay

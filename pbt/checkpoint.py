@@ -74,7 +74,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from pbt.config import config_diff, to_dict
+from pbt.base import layout
+from pbt.base.config import config_diff, to_dict
 
 FORMAT = "trajedi-hanabi-checkpoint"
 FORMAT_VERSION = 1
@@ -357,7 +358,7 @@ def _complete_checkpoints(root: Path) -> list[tuple[int, Path]]:
 
 def _root_of(path: Path) -> Path:
     """The checkpoints root for a run's logdir or for the root itself."""
-    sub = path / "checkpoints"
+    sub = path / layout.CHECKPOINTS_DIR
     return sub if sub.is_dir() and not (path / LATEST).exists() else path
 
 
@@ -481,7 +482,7 @@ class StagedCheckpoint:
         """Publish the checkpoint; returns its final directory ``root/ckpt-<tag>``
         (``root/ckpt-<tag>+<seq>`` when the tag already exists).
 
-        `config`: the run's config as plain data (`pbt.config.to_dict`) or the
+        `config`: the run's config as plain data (`pbt.base.config.to_dict`) or the
         config dataclass; `meta`: JSON data such as counters, returned exactly
         by the reader (Python ints of any size and floats round-trip exactly;
         as in any JSON, tuples come back as lists and dict keys as str).
@@ -967,7 +968,7 @@ def resume_checkpoint(path: str | Path, hashes: bool = False) -> Path:
 # ---------------------------------------------------------------------------
 # One run at a time in a run directory.
 
-LOCK_FILE = ".lock"
+LOCK_FILE = layout.LOCK_FILE
 
 
 class RunDirInUse(CheckpointError):

@@ -25,7 +25,7 @@ from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet
 from envs.factory import EnvConfig, make_vec_env
 from envs.vec_env import VecEnv
 from pbt.analysis import eval_figures
-from pbt.core import policy_name
+from pbt.base.core import policy_name
 from pbt.policies import BatchedPolicies, acting_device
 
 MAX_SEED = 2**32 - 1

@@ -28,7 +28,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from pbt.core import RolloutStats, policy_name
+from pbt.base.core import RolloutStats, policy_name
 from pbt.schedule import Coordinator
 
 # learner extras with a dedicated tag; every other scalar goes to learner/<key>/<p>

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from agents.r2d2 import ExplorationConfig, RecurrentQNet, State, select_actions
-from pbt.core import Snapshot
+from pbt.base.core import Snapshot
 
 
 def acting_device(name: str | torch.device) -> torch.device:

@@ -15,7 +15,7 @@ from agents.r2d2 import ExplorationConfig, NetworkConfig
 from envs.factory import EnvConfig, game_config
 from envs.hanabi import HanabiConfig
 from envs.signal_game import SignalGameConfig
-from pbt.config import ConfigError, check, to_dict
+from pbt.base.config import ConfigError, check, to_dict
 from pbt.evaluation import MAX_SEED as MAX_EVAL_SEED
 from pbt.rollout import RolloutConfig
 from pbt.schedule import FlowConfig, PopulationConfig

@@ -60,8 +60,8 @@ from pathlib import Path
 import torch
 
 from envs.hanabi import _rank_counts
-from pbt.config import ConfigError
-from pbt.core import STEP_SPECS
+from pbt.base.config import ConfigError
+from pbt.base.core import STEP_SPECS
 from pbt.pool_config import PoolConfig
 
 
@@ -218,7 +218,7 @@ def variant_dims(cfg: PoolConfig) -> Dims:
 
 def stored_step_bytes(d: Dims) -> int:
     """Bytes of one step of a replay episode: both seats, observations bit-packed
-    (`pbt.core.STEP_SPECS`, stored as `replay.prioritized` keeps them)."""
+    (`pbt.base.core.STEP_SPECS`, stored as `replay.prioritized` keeps them)."""
     sizes = {"T": 1, "D": math.ceil(d.obs_dim / 8), "A": d.num_actions, "H": d.hand_size}
     return sum(math.prod(f.shape(sizes)) * f.dtype.itemsize for f in STEP_SPECS)
 

@@ -10,7 +10,7 @@ Placement (one process each)::
 
 The actors are thin: `LearnerActor` wraps the same `pbt.trainer.PolicyTrainer` the serial
 runtime uses (with proxies that forward its `Replay` and `Store` calls to the actors), and
-`RolloutActor` the same `RolloutWorker`, routing its episodes with `pbt.core.route`.
+`RolloutActor` the same `RolloutWorker`, routing its episodes with `pbt.base.core.route`.
 
 The driver (`RayRunner`, in the process that runs `launch/hanabi_pool.py`) places the actors
 and schedules their calls: it keeps `flow.max_inflight_rollouts` rollout calls in flight per
@@ -39,8 +39,9 @@ import ray
 import torch
 from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 
+from pbt.base import layout
+from pbt.base.core import Batch, EpisodeBatch, Match, RolloutStats, Snapshot, policy_name, route
 from pbt.builder import EnvDims, PolicyBuffers, SampleKey, make_buffers, make_learner, make_worker
-from pbt.core import Batch, EpisodeBatch, Match, RolloutStats, Snapshot, policy_name, route
 from pbt.evaluation import evaluation_report
 from pbt.placement import FIX, Demand, PlacementError
 from pbt.pool_config import PoolConfig
@@ -327,7 +328,7 @@ class RayRunner(RunnerBase):
         self._check_fits()
         self._cfg_ref = ray.put(cfg)  # shared by the evaluation tasks
         self.store = _actor_class(SnapshotStoreActor).remote()
-        self.logger = _actor_class(LoggerActor).remote(str(self.logdir / "tb"))
+        self.logger = _actor_class(LoggerActor).remote(str(layout.RunLayout(self.logdir).tb))
         self.replays = {p: self._new_replay(p) for p in self.policy_ids}
         self.learners = {p: self._new_learner(p) for p in self.policy_ids}
         self.workers = {w: self._new_worker(w) for w in range(cfg.rollout.num_workers)}

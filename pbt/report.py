@@ -30,9 +30,10 @@ import torch
 from agents.r2d2 import NetworkConfig, RecurrentQNet
 from envs.factory import GAMES, EnvConfig, game_config_from_dict, game_name, make_vec_env
 from pbt import analysis
+from pbt.base import layout
+from pbt.base.config import ConfigError, from_dict, to_dict
+from pbt.base.core import br_id, policy_name
 from pbt.checkpoint import CheckpointError, latest_checkpoint, open_checkpoint
-from pbt.config import ConfigError, from_dict, to_dict
-from pbt.core import br_id, policy_name
 from pbt.evaluation import PairResult, play_pairs
 
 AGENT_MODES = ("auto", "br", "members")
@@ -88,7 +89,8 @@ def one_line(err: BaseException) -> str:
 
 def _run_dir_of(ckpt: Path) -> Path:
     """The run directory of a checkpoint ``<run>/checkpoints/ckpt-*``, else the checkpoint's parent."""
-    return ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+    run = layout.RunLayout.of_checkpoint(ckpt)
+    return run.root if run is not None else ckpt.parent
 
 
 def _variant(env: EnvConfig) -> dict[str, Any]:
@@ -138,7 +140,7 @@ def load_run(path: str | Path, agents: str) -> tuple[Path, EnvConfig, list[Agent
     probe.close()
     out = []
     for pid in ids:
-        name = f"learner_{pid}"
+        name = layout.learner_state(pid)
         try:
             state = reader.load_state(name)
         except CheckpointError as err:

@@ -27,8 +27,8 @@ import torch
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, per_game_epsilons
 from envs.factory import EnvConfig, make_vec_env
 from envs.vec_env import StepOutput
-from pbt.config import check
-from pbt.core import Episode, EpisodeKind, EpisodeSummary, Match, RolloutStats, Snapshot
+from pbt.base.config import check
+from pbt.base.core import Episode, EpisodeKind, EpisodeSummary, Match, RolloutStats, Snapshot
 from pbt.policies import BatchedPolicies
 from pbt.policies import acting_device as acting_device  # RolloutConfig.device's meaning
 

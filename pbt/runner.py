@@ -6,15 +6,11 @@ to components only through a handful of hooks (get/set state of learners,
 buffers and the snapshot store). `SerialRunner` implements the hooks with
 the objects in this process; `pbt.ray_runtime.RayRunner` with Ray actors.
 Both train through `pbt.trainer.PolicyTrainer`, route episodes with
-`pbt.core.route`, leave every flow-control decision to the `Coordinator`,
+`pbt.base.core.route`, leave every flow-control decision to the `Coordinator`,
 and end with a `RunSummary`.
 
-Run directory layout::
-
-    <logdir>/config.yaml     the full config of the run (every default filled in)
-    <logdir>/tb/             TensorBoard events (one tree per run)
-    <logdir>/checkpoints/    ckpt-<tag>/ directories and LATEST (see pbt.checkpoint)
-    <logdir>/.lock           flock-ed by the run using the directory (its process id); gone at its end
+The run directory's layout (config.yaml, tb/, checkpoints/, .lock and the names inside a
+checkpoint) is named once, in `pbt.base.layout`.
 
 Checkpoints: every `checkpoint.every_s` while the budget lasts, once at the end (before
 the final evaluation; not again when nothing changed since the last one), and on Ctrl-C
@@ -34,6 +30,9 @@ from typing import Any, Callable
 import torch
 import yaml
 
+from pbt.base import layout
+from pbt.base.config import to_dict
+from pbt.base.core import Actor, Learner, Snapshot, policy_name, route
 from pbt.builder import (
     EnvDims,
     PolicyBuffers,
@@ -51,8 +50,6 @@ from pbt.checkpoint import (
     resume_checkpoint,
     resume_hint,
 )
-from pbt.config import to_dict
-from pbt.core import Actor, Learner, Snapshot, policy_name, route
 from pbt.evaluation import evaluation_report
 from pbt.metrics import RunMetrics
 from pbt.pool_config import RESUME_MAY_CHANGE, PoolConfig, config_defaults
@@ -154,6 +151,7 @@ class RunnerBase(abc.ABC):
         self.cfg = cfg
         self.log = log or _print
         self.logdir = Path(logdir)
+        self.layout = layout.RunLayout(self.logdir)
         self.resume_from = Path(resume) if resume is not None else None
         self.elapsed_before = 0.0  # wall seconds of earlier sessions of this run (resume)
         self.cpu_before = 0.0  # CPU seconds of this process in earlier sessions (resume)
@@ -175,7 +173,7 @@ class RunnerBase(abc.ABC):
                 self._lock = RunDirLock(self.logdir)
             if self.resume_from is None:
                 self._write_config()  # a resume writes it once restore() has succeeded
-            self.ckpt_root = self.logdir / "checkpoints"
+            self.ckpt_root = self.layout.checkpoints
             self.ckpt_writer = CheckpointWriter(self.ckpt_root, keep=cfg.checkpoint.keep, log=self.log)
         except BaseException:
             self.release()
@@ -199,7 +197,7 @@ class RunnerBase(abc.ABC):
         self.metrics.start_session(self.coord, self._t_start)
 
     def _write_config(self) -> None:
-        (self.logdir / "config.yaml").write_text(yaml.safe_dump(to_dict(self.cfg), sort_keys=False))
+        self.layout.config.write_text(yaml.safe_dump(to_dict(self.cfg), sort_keys=False))
 
     def _open_resume(self, where: str | Path) -> CheckpointReader:
         """The checkpoint `where` names, verified against this run's config (writes nothing).
@@ -252,13 +250,13 @@ class RunnerBase(abc.ABC):
         tag = f"{self.coord.env_steps:012d}"
         t0 = time.monotonic()
         with self.ckpt_writer.begin(tag) as stage:
-            stage.save_state("coordinator", self.coord.state_dict())
+            stage.save_state(layout.COORDINATOR_STATE, self.coord.state_dict())
             for p, state in self.learner_states().items():
-                stage.save_state(f"learner_{p}", state)
-            stage.save_state("store", self.store_state())
+                stage.save_state(layout.learner_state(p), state)
+            stage.save_state(layout.STORE_STATE, self.store_state())
             if self.cfg.checkpoint.save_replay:
                 for p, state in self.buffer_states().items():
-                    stage.save_file(f"replay_{p}.npz", _saver(state))
+                    stage.save_file(layout.replay_file(p), _saver(state))
             meta = {
                 "env_steps": self.coord.env_steps, "episodes": self.coord.episodes,
                 "updates": {str(k): v for k, v in self.coord.updates.items()},
@@ -309,12 +307,12 @@ class RunnerBase(abc.ABC):
         def state(name: str) -> Any:
             return states[name] if name in states else reader.load_state(name)
 
-        learners = {p: state(f"learner_{p}") for p in self.policy_ids}
+        learners = {p: state(layout.learner_state(p)) for p in self.policy_ids}
         buffers = None
         if reader.meta.get("replay_saved"):
-            buffers = {p: load_state(reader.file(f"replay_{p}.npz")) for p in self.policy_ids}
-        store = state("store")
-        self.coord.load_state_dict(state("coordinator"))
+            buffers = {p: load_state(reader.file(layout.replay_file(p))) for p in self.policy_ids}
+        store = state(layout.STORE_STATE)
+        self.coord.load_state_dict(state(layout.COORDINATOR_STATE))
         self.load_components(learners, buffers, store)
         # warm-up restarts from what the buffers hold (nothing when the replay was not saved)
         self.coord.set_stored(self.buffer_counts())
@@ -432,7 +430,7 @@ class SerialRunner(RunnerBase):
             except BaseException:
                 self.release()
                 raise
-        self.tb = TBLogger(self.logdir / "tb")
+        self.tb = TBLogger(self.layout.tb)
         for p in self.policy_ids:
             self.coord.record_publish(p, self.store.versions()[p])
         matches = self.coord.matches()

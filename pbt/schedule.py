@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from pbt.config import check
-from pbt.core import EpisodeKind, Match, RolloutStats, br_id, route_counts
+from pbt.base.config import check
+from pbt.base.core import EpisodeKind, Match, RolloutStats, br_id, route_counts
 
 
 @dataclass

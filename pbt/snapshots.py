@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any, Iterable
 
-from pbt.core import Snapshot
+from pbt.base.core import Snapshot
 
 
 class SnapshotStore:

@@ -34,9 +34,10 @@ from ray.exceptions import (
     RayTaskError,
 )
 
+from pbt.base import layout
+from pbt.base.config import to_dict
+from pbt.base.core import policy_name
 from pbt.checkpoint import CheckpointReader, latest_checkpoint, open_checkpoint
-from pbt.config import to_dict
-from pbt.core import policy_name
 from pbt.pool_config import RESUME_MAY_CHANGE, PoolConfig, config_defaults
 from pbt.schedule import Coordinator
 from replay.checkpoint import load_state
@@ -221,7 +222,7 @@ class Supervisor:
         r.learners[policy_id] = actor = r._new_learner(policy_id)
         reader = self._checkpoint_reader()
         if reader is not None:
-            ray.get(actor.load_state_dict.remote(reader.load_state(f"learner_{policy_id}")),
+            ray.get(actor.load_state_dict.remote(reader.load_state(layout.learner_state(policy_id))),
                     timeout=timeout)
             src = f"checkpoint {reader.path.name}"
         else:
@@ -254,7 +255,7 @@ class Supervisor:
         self._replays_rebuilt_at = time.monotonic()
         reader = self._checkpoint_reader()
         if reader is not None and reader.meta.get("replay_saved"):
-            ray.get(actor.load_state_dict.remote(load_state(reader.file(f"replay_{policy_id}.npz"))),
+            ray.get(actor.load_state_dict.remote(load_state(reader.file(layout.replay_file(policy_id)))),
                     timeout=timeout)
             src = f"checkpoint {reader.path.name}"
         else:

@@ -18,8 +18,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from pbt.base.core import Learner, Replay, Snapshot, Store
 from pbt.builder import sample_key
-from pbt.core import Learner, Replay, Snapshot, Store
 from pbt.pool_config import PoolConfig
 
 

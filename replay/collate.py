@@ -1,13 +1,13 @@
 """Pad whole episodes of different lengths into one `Batch` (the learner's hot path).
 
-Each step field of `pbt.core.STEP_SPECS` gets one preallocated array of its
+Each step field of `pbt.base.core.STEP_SPECS` gets one preallocated array of its
 ``batch_dtype`` already holding its ``pad``; each episode is then copied into its rows
 once. Padding steps (``t >= T_b``) hold: ``mask`` False, zero observations, a legal mask
 with only the no-op (last index) set, action = the no-op, acting 0, reward 0, aux class 2
 ("other") with ``aux_mask`` False, and ``logp_mu`` 0. A network can run over them without
 NaNs; losses weight by ``mask``.
 
-The replay stores observations bit-packed (`pbt.core.pack_obs`); it passes
+The replay stores observations bit-packed (`pbt.base.core.pack_obs`); it passes
 ``obs_dim`` and collate pads the packed bytes, then unpacks the whole batch
 once (zero bytes unpack to zero observations, so padding is unchanged).
 """
@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pbt.core import (
+from pbt.base.core import (
     EPISODE_FIELD,
     NOOP,
     STEP_SPECS,
@@ -72,11 +72,11 @@ def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray 
         indices: [B] replay slots (default: -1, not from a replay).
         generations: [B] slot generations (default: -1).
         obs_dim: None: ``episodes[b].obs`` are [T, 2, D] uint8. An int D: they are
-            bit-packed, [T, 2, ceil(D / 8)] (`pbt.core.pack_obs`), and the batch's obs
+            bit-packed, [T, 2, ceil(D / 8)] (`pbt.base.core.pack_obs`), and the batch's obs
             are unpacked to D; the result is the same as collating the unpacked episodes.
 
     Returns:
-        A `Batch` with T = max episode length; see `pbt.core.Batch` for dtypes.
+        A `Batch` with T = max episode length; see `pbt.base.core.Batch` for dtypes.
     """
     B = len(episodes)
     if B == 0:

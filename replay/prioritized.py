@@ -26,7 +26,7 @@ Usage::
     sp.save("ckpt/replay_sp0.npz"); sp.load("ckpt/replay_sp0.npz")
 
 Observations are binary (HLE's canonical encoding) and are stored bit-packed
-along their last axis (`pbt.core.pack_obs`, 8x smaller: they were ~95% of an
+along their last axis (`pbt.base.core.pack_obs`, 8x smaller: they were ~95% of an
 episode's bytes); `add` packs, `add_batch` stores a worker's packed bits as
 they are, and `sample` unpacks once per batch (in `collate`). Everything that
 hands out episodes (`sample`, ``buf[slot]``) gives them unpacked.
@@ -44,8 +44,8 @@ from typing import Any, Literal, cast
 
 import numpy as np
 
-from pbt.config import check
-from pbt.core import (
+from pbt.base.config import check
+from pbt.base.core import (
     EPISODE_FIELD,
     EPISODE_FIELDS,
     STEP_FIELDS,
@@ -67,7 +67,7 @@ STATE_FORMAT = "trajedi-replay-v2"
 """v2: ``ep_obs`` holds bit-packed observations [sum T, 2, ceil(D / 8)]."""
 _OLD_FORMATS = {"trajedi-replay-v1": "one byte per observation bit"}
 
-# What an Episode must be to be stored is `pbt.core.EPISODE_FIELDS` (ndim and dtype checked
+# What an Episode must be to be stored is `pbt.base.core.EPISODE_FIELDS` (ndim and dtype checked
 # exactly, so that memory use is what the table says and a saved buffer restores bit for
 # bit). Stored records have the same fields with obs bit-packed (still 3-d uint8, last axis
 # ceil(D / 8)); per-step fields are concatenated along T in the state dict, in table order.
@@ -309,7 +309,7 @@ class PrioritizedEpisodeReplay:
 
     def _check_episode(self, ep: Episode) -> tuple[int, int, int, int]:
         if not isinstance(ep, Episode):
-            raise TypeError(f"add: episode must be a pbt.core.Episode, got {type(ep).__name__}")
+            raise TypeError(f"add: episode must be a pbt.base.core.Episode, got {type(ep).__name__}")
         for spec in STEP_SPECS:
             name, arr = spec.name, getattr(ep, spec.name)
             if not isinstance(arr, np.ndarray):
@@ -388,7 +388,7 @@ class PrioritizedEpisodeReplay:
         0/1). New episodes get the running max priority (`ReplayConfig.insert_with_max_priority`).
         """
         if not isinstance(batch, EpisodeBatch):
-            raise TypeError(f"add_batch: expected a pbt.core.EpisodeBatch, got {type(batch).__name__}")
+            raise TypeError(f"add_batch: expected a pbt.base.core.EpisodeBatch, got {type(batch).__name__}")
         E = len(batch)
         if E == 0:
             return np.zeros(0, np.int64)

@@ -1,4 +1,4 @@
-"""Shared test fixtures: small synthetic records with the shapes and dtypes of pbt.core, and
+"""Shared test fixtures: small synthetic records with the shapes and dtypes of pbt.base.core, and
 run directories as the runner writes them."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
+from pbt.base.config import load_config, to_dict
+from pbt.base.core import Episode, EpisodeKind
 from pbt.builder import env_dims, make_learner
 from pbt.checkpoint import CheckpointWriter
-from pbt.config import load_config, to_dict
-from pbt.core import Episode, EpisodeKind
 from pbt.pool_config import PoolConfig
 from pbt.schedule import Coordinator
 from pbt.snapshots import SnapshotStore

@@ -7,7 +7,15 @@ from typing import Literal, Optional
 
 import pytest
 
-from pbt.config import ConfigError, check, config_diff, describe, from_dict, load_config, to_dict
+from pbt.base.config import (
+    ConfigError,
+    check,
+    config_diff,
+    describe,
+    from_dict,
+    load_config,
+    to_dict,
+)
 
 
 @dataclass

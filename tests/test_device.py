@@ -31,14 +31,14 @@ from agents.r2d2 import (
 )
 from launch import evaluate, hanabi_pool
 from pbt import preflight
+from pbt.base.config import ConfigError, load_config
+from pbt.base.trajedi import trajedi_surrogate
 from pbt.builder import env_dims, make_learner, make_worker
-from pbt.config import ConfigError, load_config
 from pbt.evaluation import play_pairs
 from pbt.placement import Demand
 from pbt.pool_config import PoolConfig
 from pbt.rollout import acting_device
 from pbt.schedule import Coordinator
-from pbt.trajedi import trajedi_surrogate
 from replay.collate import collate
 
 REPO = Path(__file__).resolve().parent.parent

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from helpers import make_episode
 
-from pbt.core import STEP_FIELDS, EpisodeBatch
+from pbt.base.core import STEP_FIELDS, EpisodeBatch
 from replay.prioritized import PrioritizedEpisodeReplay, ReplayConfig
 
 

@@ -1,4 +1,4 @@
-"""The episode spec table (`pbt.core.EPISODE_FIELDS`) is the one description of an Episode's
+"""The episode spec table (`pbt.base.core.EPISODE_FIELDS`) is the one description of an Episode's
 arrays: the records, the replay's storage and state file, collate and the learner's batch
 check all agree with it, and a replay state is byte for byte what it was before the table."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from helpers import make_episode
 
-from pbt.core import EPISODE_FIELDS, STEP_FIELDS, STEP_SPECS, Batch, Episode, EpisodeBatch
+from pbt.base.core import EPISODE_FIELDS, STEP_FIELDS, STEP_SPECS, Batch, Episode, EpisodeBatch
 from pbt.preflight import Dims, stored_step_bytes
 from replay.prioritized import PrioritizedEpisodeReplay, ReplayConfig
 

@@ -26,7 +26,7 @@ from agents.r2d2 import NetworkConfig, RecurrentQNet
 from envs.hanabi import HanabiConfig, HanabiVecEnv
 from launch import evaluate
 from pbt import analysis, report
-from pbt.config import load_config, to_dict
+from pbt.base.config import load_config, to_dict
 from pbt.evaluation import play_pairs
 from pbt.policies import PaddedStateNet
 from pbt.pool_config import PoolConfig

@@ -26,11 +26,11 @@ from agents.tabular import (
     trajectory_log_probs,
 )
 from envs.toys import complete_tree
-from pbt.config import ConfigError, load_config
+from pbt.base.config import ConfigError, load_config
+from pbt.base.trajedi import trajedi_surrogate
 from pbt.metrics import RunMetrics
 from pbt.pool_config import PoolConfig
 from pbt.schedule import Coordinator
-from pbt.trajedi import trajedi_surrogate
 
 # ------------------------------------------------------------------ the rule, by hand
 #

@@ -8,18 +8,45 @@ generator the same way. Observations are compared with HLE's
 ``ObservationEncoder``; Other-Play renamings with `slow_encoding`, a plain
 section-by-section re-implementation of the canonical encoder written from the
 HLE observation objects (it never touches the env's gather index maps).
+
+Every test that builds an env runs on both backends (`HanabiConfig.backend`):
+"c", the compiled batched step, and "python", the pure-Python reference; one
+more test steps the two side by side and asserts identical outputs.
 """
 
 from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hanabi_learning_environment import pyhanabi
 
+import envs.hanabi as hanabi_module
 from envs.hanabi import HanabiConfig, HanabiVecEnv, IllegalActionError
-from pbt.config import ConfigError
+from pbt.base.config import ConfigError, from_dict
 
 MT = pyhanabi.HanabiMoveType
+
+# The small variants the tests play besides full Hanabi (every rule path: 1 colour, 1 rank,
+# 1 life, hands of 1..4, token limits).
+VARIANTS = [
+    HanabiConfig(colors=2, ranks=5, hand_size=3),
+    HanabiConfig(colors=3, ranks=2, hand_size=2, max_information_tokens=4, max_life_tokens=1),
+    HanabiConfig(colors=1, ranks=1, hand_size=1, max_information_tokens=1, max_life_tokens=1),
+    HanabiConfig(colors=4, ranks=4, hand_size=4, max_information_tokens=5, max_life_tokens=2),
+]
+
+
+@pytest.fixture(params=["c", "python"])
+def backend(request) -> str:
+    """The env backend a test runs on."""
+    return request.param
 
 
 # ---------------------------------------------------------------- references
@@ -266,8 +293,8 @@ def ref_acting(row: np.ndarray, env: HanabiVecEnv) -> int:
 
 # ---------------------------------------------------------------- tests
 
-def test_layout_hand_computed_full_game():
-    env = HanabiVecEnv(HanabiConfig(), 1, 0)
+def test_layout_hand_computed_full_game(backend):
+    env = HanabiVecEnv(HanabiConfig(backend=backend), 1, 0)
     lay = env.layout
     # Full two-player game: 2*25+2... hands = 5*25 + 2, board = 40 + 25 + 8 + 3,
     # discards = 50, last action = 2+4+2+5+5+5+5+25+2, knowledge = 2*5*(25+5+5).
@@ -282,8 +309,9 @@ def test_layout_hand_computed_full_game():
     assert env.noop == 20 and env.max_score == 25
 
 
-def test_matches_hle_move_by_move():
-    seen = run_lockstep(HanabiConfig(), num_games=3, steps=200, seed=11, check_slow=True)
+def test_matches_hle_move_by_move(backend):
+    seen = run_lockstep(HanabiConfig(backend=backend), num_games=3, steps=200, seed=11,
+                        check_slow=True)
     # The play must have reached the situations whose rules differ: finished games
     # (auto-reset), hands shorter than H after the deck ran out, max info tokens
     # (no discard) and no info tokens (no hint).
@@ -291,13 +319,9 @@ def test_matches_hle_move_by_move():
     assert seen["empty_slot"] > 0 and seen["no_discard"] > 0 and seen["no_hint"] > 0
 
 
-@pytest.mark.parametrize("cfg", [
-    HanabiConfig(colors=2, ranks=5, hand_size=3),
-    HanabiConfig(colors=3, ranks=2, hand_size=2, max_information_tokens=4, max_life_tokens=1),
-    HanabiConfig(colors=1, ranks=1, hand_size=1, max_information_tokens=1, max_life_tokens=1),
-    HanabiConfig(colors=4, ranks=4, hand_size=4, max_information_tokens=5, max_life_tokens=2),
-])
-def test_variants_follow_hle(cfg):
+@pytest.mark.parametrize("cfg", VARIANTS)
+def test_variants_follow_hle(cfg, backend):
+    cfg = replace(cfg, backend=backend)
     env = HanabiVecEnv(cfg, 2, 5)
     game = pyhanabi.HanabiGame(env.params)
     assert [env.obs_dim] == pyhanabi.ObservationEncoder(game).shape()
@@ -311,9 +335,9 @@ def test_variants_follow_hle(cfg):
     assert seen["done"] >= 1
 
 
-def test_hide_last_action_zeroes_exactly_that_section():
-    plain = HanabiVecEnv(HanabiConfig(), 4, 7)
-    hidden = HanabiVecEnv(HanabiConfig(hide_last_action=True), 4, 7)
+def test_hide_last_action_zeroes_exactly_that_section(backend):
+    plain = HanabiVecEnv(HanabiConfig(backend=backend), 4, 7)
+    hidden = HanabiVecEnv(HanabiConfig(hide_last_action=True, backend=backend), 4, 7)
     la = plain.layout.last_action
     outside = np.ones(plain.obs_dim, dtype=bool)
     outside[la] = False
@@ -374,8 +398,9 @@ def op_lockstep(cfg: HanabiConfig, num_games: int, steps: int, seed: int):
     return np.array(perms_seen), colour_hints_checked
 
 
-def test_other_play_renames_colours_consistently():
-    perms, hints = op_lockstep(HanabiConfig(other_play=True), num_games=3, steps=150, seed=4)
+def test_other_play_renames_colours_consistently(backend):
+    perms, hints = op_lockstep(HanabiConfig(other_play=True, backend=backend), num_games=3,
+                               steps=150, seed=4)
     identity = np.arange(5)
     permuted_seat = [int((p[1] != identity).any()) if (p[0] == identity).all() else 0
                      for p in perms]
@@ -386,9 +411,9 @@ def test_other_play_renames_colours_consistently():
     assert hints > 5
 
 
-def test_other_play_identity_reproduces_plain_env():
+def test_other_play_identity_reproduces_plain_env(backend):
     # One colour: the only permutation is the identity, so Other-Play must change nothing.
-    cfg = dict(colors=1, ranks=5, hand_size=2)
+    cfg = dict(colors=1, ranks=5, hand_size=2, backend=backend)
     plain = HanabiVecEnv(HanabiConfig(**cfg), 3, 9)
     op = HanabiVecEnv(HanabiConfig(**cfg, other_play=True), 3, 9)
     rng = np.random.default_rng(1)
@@ -400,8 +425,8 @@ def test_other_play_identity_reproduces_plain_env():
         actions = np.argmax(rng.random(a.legal.shape) * a.legal, axis=-1)
         a, b = plain.step(actions), op.step(actions)
     # Five colours: the true-colour seat of each Other-Play game sees what the plain env shows.
-    plain = HanabiVecEnv(HanabiConfig(), 3, 9)
-    op = HanabiVecEnv(HanabiConfig(other_play=True), 3, 9)
+    plain = HanabiVecEnv(HanabiConfig(backend=backend), 3, 9)
+    op = HanabiVecEnv(HanabiConfig(other_play=True, backend=backend), 3, 9)
     a, b = plain.reset(), op.reset()
     identity = np.arange(5)
     for _ in range(40):
@@ -421,9 +446,9 @@ def test_other_play_identity_reproduces_plain_env():
         np.testing.assert_array_equal(a.reward, b.reward)
 
 
-def test_seed_reproducible_and_games_differ():
+def test_seed_reproducible_and_games_differ(backend):
     def run(seed, steps=40):
-        env = HanabiVecEnv(HanabiConfig(other_play=True), 4, seed)
+        env = HanabiVecEnv(HanabiConfig(other_play=True, backend=backend), 4, seed)
         rng = np.random.default_rng(0)
         out = env.reset()
         frames = [out.obs]
@@ -442,16 +467,16 @@ def test_seed_reproducible_and_games_differ():
     assert len({first[g].tobytes() for g in range(4)}) == 4
 
 
-def test_outputs_are_fresh_arrays():
-    env = HanabiVecEnv(HanabiConfig(), 2, 0)
+def test_outputs_are_fresh_arrays(backend):
+    env = HanabiVecEnv(HanabiConfig(backend=backend), 2, 0)
     out0 = env.reset()
     keep = out0.obs.copy()
     env.step(np.argmax(out0.legal, axis=-1))
     np.testing.assert_array_equal(out0.obs, keep)
 
 
-def test_illegal_action_names_game_seat_and_legal_moves():
-    env = HanabiVecEnv(HanabiConfig(), 2, 0)
+def test_illegal_action_names_game_seat_and_legal_moves(backend):
+    env = HanabiVecEnv(HanabiConfig(backend=backend), 2, 0)
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros((2, 2), dtype=np.int64))
     out = env.reset()
@@ -499,21 +524,22 @@ def test_config_errors_name_the_field(kwargs, key):
     assert err.value.key == key
 
 
-def test_constructor_argument_errors():
+def test_constructor_argument_errors(backend):
     with pytest.raises(ValueError, match="num_games"):
-        HanabiVecEnv(HanabiConfig(), 0, 0)
+        HanabiVecEnv(HanabiConfig(backend=backend), 0, 0)
     with pytest.raises(ValueError, match="seed"):
-        HanabiVecEnv(HanabiConfig(), 1, -1)
+        HanabiVecEnv(HanabiConfig(backend=backend), 1, -1)
 
 
-def test_bombed_is_hles_out_of_life_tokens_status():
+def test_bombed_is_hles_out_of_life_tokens_status(backend):
     """`bombed` against an independent pyhanabi game's end-of-game status, move by move.
 
     The policy plays slot 1 with probability 1/3 (bomb-outs) and otherwise makes a
     random non-play legal move (games that run out of cards, some scoring 0 without
     bombing), so both end reasons and the score-0-but-not-bombed case occur.
     """
-    cfg = HanabiConfig(colors=2, ranks=2, hand_size=2, max_information_tokens=2, max_life_tokens=1)
+    cfg = HanabiConfig(colors=2, ranks=2, hand_size=2, max_information_tokens=2, max_life_tokens=1,
+                       backend=backend)
     n, seed = 6, 21
     env = HanabiVecEnv(cfg, n, seed)
     ref = Reference(env)
@@ -546,3 +572,122 @@ def test_bombed_is_hles_out_of_life_tokens_status():
                 ref.states[g] = ref._fresh(g)
     assert ends["bombed"] > 0 and ends["out_of_cards"] > 0 and ends["zero_not_bombed"] > 0, ends
     assert not env.reset().bombed.any()
+
+
+# ---------------------------------------------------------------- the two backends
+
+FIELDS = ("obs", "legal", "acting", "reward", "done", "score", "aux", "aux_mask", "colour_perm",
+          "final_colour_perm", "bombed")
+
+
+@pytest.mark.parametrize("cfg", [HanabiConfig()] + VARIANTS + [
+    # The kernels' limits: the longest hand, token counts past full Hanabi's.
+    HanabiConfig(hand_size=8, max_information_tokens=20, max_life_tokens=5)])
+@pytest.mark.parametrize("tweak", [{}, {"other_play": True}, {"hide_last_action": True},
+                                   {"other_play": True, "hide_last_action": True}])
+def test_c_backend_equals_python_reference_step_by_step(cfg, tweak):
+    """Both backends on the same random games: every output field identical at every step.
+
+    The policy plays a card its aux label calls playable with probability 0.6 (long games,
+    fireworks completed, information tokens won back), else a uniformly random legal move (bad
+    plays, bomb-outs, hints and discards), so every rule path and auto-reset happens."""
+    envs = [HanabiVecEnv(replace(cfg, backend=b, **tweak), 12, 31) for b in ("c", "python")]
+    outs = [env.reset() for env in envs]
+    rng = np.random.default_rng(5)
+    done = 0
+    for t in range(250):
+        for f in FIELDS:
+            a, b = getattr(outs[0], f), getattr(outs[1], f)
+            assert a.dtype == b.dtype and a.shape == b.shape, f
+            np.testing.assert_array_equal(a, b, err_msg=f"{f} at step {t}")
+        out = outs[0]
+        actions = np.argmax(rng.random(out.legal.shape) * out.legal, axis=-1)    # [N, 2]
+        me = out.acting.astype(np.int64)
+        playable = out.aux[np.arange(12), me] == 0                                 # [N, H]
+        take = playable.any(-1) & (rng.random(12) < 0.6)
+        actions[take, me[take]] = envs[0].move_names().index("P1") + playable[take].argmax(-1)
+        outs = [env.step(actions) for env in envs]
+        done += int(outs[0].done.sum())
+    assert done >= 12
+
+
+def test_backend_config_key():
+    assert HanabiConfig().backend == "c"
+    assert from_dict(HanabiConfig, {"backend": "python"}).backend == "python"
+    with pytest.raises(ConfigError) as err:
+        HanabiConfig(backend="cuda")
+    assert err.value.key == "backend" and "'c' or 'python'" in str(err.value)
+    with pytest.raises(ConfigError, match="backend"):
+        from_dict(HanabiConfig, {"backend": "fast"})
+
+
+def test_c_backend_without_extension_says_how_to_build(monkeypatch):
+    # As if envs/_hanabi_c*.so were missing: importing it fails.
+    monkeypatch.setattr(hanabi_module, "_C_EXT", None)
+    monkeypatch.setitem(sys.modules, "envs._hanabi_c", None)
+    with pytest.raises(RuntimeError) as err:
+        HanabiVecEnv(HanabiConfig(), 2, 0)
+    msg = str(err.value)
+    assert "\n" not in msg and "not built" in msg and "make install" in msg
+    assert "backend: python" in msg
+    HanabiVecEnv(HanabiConfig(backend="python"), 2, 0).reset()     # the reference still works
+
+
+def test_c_backend_state_copies_and_close():
+    env = HanabiVecEnv(HanabiConfig(), 3, 2)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.hle_state(0)
+    out = env.reset()
+    state = env.hle_state(1)
+    assert state.cur_player() == out.acting[1] and state.deck_size() == 40
+    env.step(np.argmax(out.legal, axis=-1))
+    assert state.deck_size() == 40                   # a copy: the env's game moved on
+    env.close()
+    env.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        env.step(np.argmax(out.legal, axis=-1))
+
+
+def _checkout_without_build(tmp_path: Path) -> Path:
+    """A copy of the repository's sources without the compiled module, as `ray job submit
+    --working-dir .` uploads them (git-ignored files left out)."""
+    repo = Path(hanabi_module.__file__).resolve().parents[1]
+    dst = tmp_path / "checkout"
+    for package in ("envs", "pbt"):
+        shutil.copytree(repo / package, dst / package,
+                        ignore=shutil.ignore_patterns("_hanabi_c*.so", "__pycache__"))
+    return dst
+
+
+def _run_env(pythonpath: list[Path]) -> subprocess.CompletedProcess:
+    # Without an editable install's import hook (it would map envs._hanabi_c to this
+    # checkout's build), as on a machine where the project is installed as a package.
+    code = ("import sys; sys.meta_path[:] = [f for f in sys.meta_path "
+            "if '__editable__' not in getattr(f, '__module__', '')]; "
+            "import numpy as np; from envs.hanabi import HanabiConfig, HanabiVecEnv; "
+            "env = HanabiVecEnv(HanabiConfig(), 2, 0); "
+            "out = env.step(np.argmax(env.reset().legal, axis=-1)); "
+            "print(sys.modules['envs._hanabi_c'].__file__)")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(map(str, pythonpath))}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, cwd=pythonpath[0], timeout=120)
+
+
+def test_c_backend_uses_the_installed_build_under_a_bare_checkout(tmp_path):
+    # The checkout comes first on the path (no .so in it); the "installed" package's envs/
+    # holds the compiled module: the env takes that one, and the same sources pass the check.
+    checkout = _checkout_without_build(tmp_path)
+    installed = tmp_path / "site" / "envs"
+    installed.mkdir(parents=True)
+    so = Path(hanabi_module._c_extension().__file__)
+    shutil.copy(so, installed / so.name)
+    run = _run_env([checkout, tmp_path / "site"])
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == str(installed / so.name)
+    # Changed C source next to the Python code: that build is refused, in one line.
+    with open(checkout / "envs" / "hanabi_step.c", "a") as f:
+        f.write("/* edited */\n")
+    run = _run_env([checkout, tmp_path / "site"])
+    assert run.returncode != 0
+    last = run.stderr.strip().splitlines()[-1]
+    assert "built from other sources" in last and "make install" in last, run.stderr

@@ -25,8 +25,8 @@ from helpers import make_episode, write_run
 from envs.hanabi import HanabiVecEnv
 from launch import evaluate, hanabi_pool
 from pbt import preflight
+from pbt.base.config import ConfigError, load_config, parse_yaml
 from pbt.builder import env_dims, make_learner
-from pbt.config import ConfigError, load_config, parse_yaml
 from pbt.pool_config import PoolConfig
 from replay.prioritized import PrioritizedEpisodeReplay, ReplayConfig
 

@@ -13,12 +13,12 @@ import torch
 from helpers import make_episode
 
 import agents.learner
-import pbt.trajedi
+import pbt.base.trajedi
 from agents.learner import LearnerConfig, R2D2Learner, TrajediConfig
 from agents.r2d2 import NetworkConfig
-from pbt.config import ConfigError
-from pbt.core import Batch
-from pbt.trajedi import trajedi_surrogate
+from pbt.base.config import ConfigError
+from pbt.base.core import Batch
+from pbt.base.trajedi import trajedi_surrogate
 from replay.collate import collate
 
 D, A, H, N_MEMBERS = 12, 7, 5, 3
@@ -128,7 +128,7 @@ def surrogate_calls(monkeypatch):
         calls.append((args, kwargs))
         return trajedi_surrogate(*args, **kwargs)
 
-    monkeypatch.setattr(pbt.trajedi, "trajedi_surrogate", spy)
+    monkeypatch.setattr(pbt.base.trajedi, "trajedi_surrogate", spy)
     monkeypatch.setattr(agents.learner, "trajedi_surrogate", spy, raising=False)
     return calls
 

@@ -12,7 +12,7 @@ import torch
 
 from agents.learner import LearnerConfig, R2D2Learner
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, select_actions
-from pbt.core import Episode, Match
+from pbt.base.core import Episode, Match
 from replay import PrioritizedEpisodeReplay, ReplayConfig
 
 # ---------------------------------------------------------------- memory task

@@ -13,7 +13,7 @@ import torch
 
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet
 from envs.hanabi import HanabiConfig, HanabiVecEnv
-from pbt.core import Match, Snapshot
+from pbt.base.core import Match, Snapshot
 from pbt.evaluation import Evaluator
 from pbt.policies import BatchedPolicies
 from pbt.rollout import RolloutWorker

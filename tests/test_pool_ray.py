@@ -17,8 +17,8 @@ ray = pytest.importorskip("ray")
 
 from test_pool_serial import REQUIRED_TAGS  # noqa: E402
 
+from pbt.base.config import load_config  # noqa: E402
 from pbt.checkpoint import latest_checkpoint, open_checkpoint  # noqa: E402
-from pbt.config import load_config  # noqa: E402
 from pbt.pool_config import PoolConfig  # noqa: E402
 from pbt.ray_runtime import RayRunner  # noqa: E402
 from pbt.tb_logger import read_scalars  # noqa: E402

@@ -132,7 +132,7 @@ def test_cpu_budget_stops_a_serial_run_and_survives_resume(tmp_path: Path):
 
 
 def test_serial_run_returns_a_run_summary(tmp_path: Path):
-    from pbt.config import load_config
+    from pbt.base.config import load_config
     from pbt.pool_config import PoolConfig
     from pbt.runner import RunSummary, SerialRunner
 

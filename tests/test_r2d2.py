@@ -24,8 +24,8 @@ from agents.r2d2 import (
     policy_log_probs,
     select_actions,
 )
-from pbt.config import ConfigError, from_dict
-from pbt.core import Snapshot
+from pbt.base.config import ConfigError, from_dict
+from pbt.base.core import Snapshot
 
 SMALL = NetworkConfig(ff_hidden=16, ff_layers=1, lstm_hidden=12, lstm_layers=2)
 

@@ -28,8 +28,8 @@ import pytest
 
 pytest.importorskip("ray")
 
+from pbt.base.config import load_config  # noqa: E402
 from pbt.checkpoint import latest_checkpoint  # noqa: E402
-from pbt.config import load_config  # noqa: E402
 from pbt.placement import Demand  # noqa: E402
 from pbt.pool_config import PoolConfig  # noqa: E402
 
@@ -222,7 +222,7 @@ def test_unplaced_actors_time_out_in_one_line(cli_cluster, tmp_path):
 _PROBE = """
 import sys
 import ray
-from pbt.config import load_config
+from pbt.base.config import load_config
 from pbt.pool_config import PoolConfig
 from pbt.ray_runtime import RayRunner
 cfg = load_config(PoolConfig, sys.argv[1], overrides=sys.argv[3:])

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from helpers import make_episode
 
-from pbt.config import ConfigError, field_docs, from_dict
-from pbt.core import EpisodeBatch, pack_obs, packed_width, unpack_obs
+from pbt.base.config import ConfigError, field_docs, from_dict
+from pbt.base.core import EpisodeBatch, pack_obs, packed_width, unpack_obs
 from replay import (
     PrioritizedEpisodeReplay,
     ReplayConfig,
@@ -515,7 +515,7 @@ def test_bad_episodes_are_rejected():
         (dataclasses.replace(ep, acting=np.full(4, 2, np.int8)), "seats 0/1"),
         (dataclasses.replace(ep, policy_ids=(0, 1)), "kind 'sp' with two policies"),
         (make_episode(4, obs_dim=13, rng=0), "buffer holds"),
-        ("not an episode", "pbt.core.Episode"),
+        ("not an episode", "pbt.base.core.Episode"),
     ]
     for bad, words in cases:
         with pytest.raises((ValueError, TypeError), match=words):

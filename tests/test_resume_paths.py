@@ -17,9 +17,9 @@ import yaml
 import pbt.metrics
 import pbt.runner
 from launch import hanabi_pool
+from pbt.base.config import load_config
 from pbt.builder import derive_seed, make_worker
 from pbt.checkpoint import MANIFEST, latest_checkpoint, open_checkpoint
-from pbt.config import load_config
 from pbt.metrics import RunMetrics
 from pbt.pool_config import PoolConfig
 from pbt.rollout import RolloutWorker

@@ -10,7 +10,7 @@ import torch
 
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, policy_log_probs
 from envs.hanabi import HanabiConfig, HanabiVecEnv
-from pbt.core import Match, Snapshot
+from pbt.base.core import Match, Snapshot
 from pbt.rollout import RolloutWorker
 from replay.prioritized import PrioritizedEpisodeReplay, ReplayConfig
 

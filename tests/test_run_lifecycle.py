@@ -136,7 +136,7 @@ def test_second_run_in_a_locked_run_directory_is_refused(run, tmp_path, capsys):
 
 
 def test_runner_takes_the_lock_before_reading_a_checkpoint(run):
-    from pbt.config import load_config
+    from pbt.base.config import load_config
     from pbt.pool_config import PoolConfig
 
     cfg = load_config(PoolConfig, SMOKE, overrides=[*FAST, "budget.total_env_steps=800"])

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbt.config import ConfigError, from_dict
-from pbt.core import EpisodeSummary, Match, RolloutStats, destinations, route, route_counts
+from pbt.base.config import ConfigError, from_dict
+from pbt.base.core import EpisodeSummary, Match, RolloutStats, destinations, route, route_counts
 from pbt.schedule import Coordinator, FlowConfig, PopulationConfig, weighted_cycle
 
 REPO = Path(__file__).resolve().parent.parent

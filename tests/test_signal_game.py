@@ -16,8 +16,8 @@ from envs.signal_game import SignalGameConfig, SignalGameVecEnv
 from envs.vec_env import IllegalActionError
 from launch import evaluate, hanabi_pool
 from pbt import analysis
+from pbt.base.config import ConfigError, load_config, to_dict
 from pbt.checkpoint import CheckpointError, CheckpointWriter, open_checkpoint
-from pbt.config import ConfigError, load_config, to_dict
 from pbt.pool_config import RESUME_MAY_CHANGE, PoolConfig, config_defaults
 
 ROOT = Path(__file__).resolve().parent.parent

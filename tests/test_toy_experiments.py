@@ -13,7 +13,7 @@ import pytest
 from launch import matrix_game, toy_trees
 from launch.matrix_game import MatrixGameConfig
 from launch.toy_trees import SETTINGS, ToyTreesConfig
-from pbt.config import ConfigError, load_config
+from pbt.base.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parent.parent
 

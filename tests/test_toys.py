@@ -30,7 +30,7 @@ from envs.toys import (
     matrix_game,
     power_of_two_reward,
 )
-from pbt.trajedi import trajedi_surrogate
+from pbt.base.trajedi import trajedi_surrogate
 
 PAYOFF = [[1.0, 0.0, 0.2], [1.0, -0.5, 0.0], [0.0, 1.0, 0.7]]
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbt.config import load_config
-from pbt.core import Snapshot
+from pbt.base.config import load_config
+from pbt.base.core import Snapshot
 from pbt.pool_config import PoolConfig
 from pbt.snapshots import SnapshotStore
 from pbt.trainer import PolicyTrainer, TrainResult, scalar_extras

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import pytest
 import torch
 
-from pbt.trajedi import (
+from pbt.base.trajedi import (
     action_kernel_matrix,
     divergence_terms,
     jsd_gamma_exact,
