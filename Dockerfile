@@ -44,7 +44,10 @@ COPY --chown=ray . .
 
 # torch first, from the chosen index, within the pin; then the project with
 # the versions the project is tested with. Ray is already in the base image
-# at the pinned version, so pip keeps it.
+# at the pinned version, so pip keeps it. The project's own build (the C step
+# of the Hanabi env, envs/_hanabi_c_build.py) needs hanabi-learning-environment
+# in pip's isolated build environment too: with pip's cache on for that line,
+# HLE is compiled once and its wheel reused for the install, then the cache goes.
 RUN pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" -c constraints.txt torch \
-    && pip install --no-cache-dir -c constraints.txt . \
+    && pip install -c constraints.txt . && pip cache purge \
     && python -c "import ray, torch, hanabi_learning_environment.pyhanabi, pbt; print('ray', ray.__version__, 'torch', torch.__version__)"

@@ -124,8 +124,7 @@ def test_dockerfile_gpu_instructions_use_the_same_ray_version():
     (lambda t: t.replace("rayproject/ray:2.61.0-py311-cpu", "rayproject/ray:2.61.0-py39-cpu"),
      "requires-python"),
     (lambda t: t.replace("ENV CMAKE_POLICY_VERSION_MINIMUM=3.5", ""), "CMAKE_POLICY_VERSION_MINIMUM"),
-    (lambda t: t.replace("pip install --no-cache-dir -c constraints.txt .",
-                         "pip install --no-cache-dir ."), "constraints.txt"),
+    (lambda t: t.replace("pip install -c constraints.txt .", "pip install ."), "constraints.txt"),
     (lambda t: t.replace("WORKDIR /home/ray/trajedi-hanabi", "WORKDIR /tmp"), "WORKDIR"),
     (lambda t: t.replace("build-essential cmake", "build-essential"), "cmake"),
 ])
