@@ -182,7 +182,7 @@ def test_routing_is_written_once():
     """`destinations` is called only by `core.route` / `core.route_counts`: every runtime
     routes through those."""
     callers = []
-    for path in sorted((REPO / "pbt").glob("*.py")):
+    for path in sorted((REPO / "pbt").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
                     and node.func.id == "destinations"):
@@ -207,7 +207,7 @@ def _writes_into_coord(target: ast.AST) -> bool:
 
 def test_no_code_outside_the_coordinator_writes_its_state():
     offenders = []
-    for path in sorted([*(REPO / "pbt").glob("*.py"), *(REPO / "launch").glob("*.py")]):
+    for path in sorted([*(REPO / "pbt").rglob("*.py"), *(REPO / "launch").glob("*.py")]):
         if path.name == "schedule.py":
             continue
         for node in ast.walk(ast.parse(path.read_text())):
