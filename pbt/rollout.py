@@ -136,16 +136,6 @@ class RolloutWorker:
         """[N, 2] policy id in each seat of each game (a view of the policies' slots)."""
         return self.policies.slot_policy.reshape(self.n, 2)
 
-    @property
-    def h(self) -> torch.Tensor:
-        """[L, 2N, H] LSTM hidden state of every slot, on the device."""
-        return self.policies.h
-
-    @property
-    def slot_eps(self) -> torch.Tensor:
-        """[2N] epsilon of every slot, on the device."""
-        return self.policies.slot_eps
-
     # ------------------------------------------------------------ assignment
     def set_matches(self, matches: Sequence[Match]) -> None:
         """Cycle for new games; games in progress finish with their current match."""

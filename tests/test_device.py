@@ -93,7 +93,7 @@ def test_rollout_device_builds_working_workers(device):
     want = torch.device("cuda" if device == "auto" and CUDA else "cpu")
     assert worker.device.type == want.type == acting_device(device).type
     assert all(p.device.type == want.type for net in worker.nets.values() for p in net.parameters())
-    assert worker.h.device.type == want.type and worker.slot_eps.device.type == want.type
+    assert worker.policies.h.device.type == want.type and worker.policies.slot_eps.device.type == want.type
     episodes, stats = worker.run(60)
     assert episodes and stats.env_steps == 60 * 8
     for ep in episodes:
@@ -412,7 +412,7 @@ def test_cuda_acting_matches_cpu(exact_fp32):
         a, lp = ref._act(out.obs, out.legal)
         b, lq = dev._act(out.obs, out.legal)
         agree.append((a == b).mean())
-        torch.testing.assert_close(dev.h.cpu(), ref.h, rtol=1e-3, atol=1e-4)
+        torch.testing.assert_close(dev.policies.h.cpu(), ref.policies.h, rtol=1e-3, atol=1e-4)
         nxt = ref.env.step(a)
         for g in np.flatnonzero(nxt.done):
             ref._assign(int(g))
