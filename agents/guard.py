@@ -32,6 +32,15 @@ already do. During the first `warmup_updates` updates the weight is 0 (no divers
 stays 0, so the reference is formed before diversity acts. The 'gate' variant skips the
 multiplier: alpha_eff = alpha while slack >= 0, else 0.
 
+The multiplier cannot undo damage: on Hanabi and on the signalling game a member that broke
+stayed broken with alpha_eff near 0 (RESULTS.md), because its own replay holds the broken play
+it learns from, and a reference read off that replay freezes. Mode 'restore' (`RestoreGuard`)
+repairs instead, in the manner of PBT's exploit step: it holds the member to a floor that does
+not drift (a fixed score, or the best of fresh greedy evaluations, never the replay), and a
+member below it for `patience` checks gets its last snapshot that met the floor back, with a
+smaller alpha. The learner keeps that snapshot; the trainer (pbt/trainer.py) plays the
+evaluations. The rule and its cost: docs/design.md §11.
+
 One `RewardGuard` guards one member (the R2D2 learner: shape ()) or an array of independent
 members at once (the tabular toys: shape [G, n]); every operation is element-wise. No torch,
 no Ray. Usage::
@@ -52,23 +61,28 @@ import numpy as np
 
 from pbt.base.config import check
 
-__all__ = ["GuardState", "RewardGuard", "TrajediGuardConfig"]
+__all__ = ["GuardState", "RestoreDecision", "RestoreGuard", "RewardGuard", "TrajediGuardConfig"]
 
 
 @dataclass
 class TrajediGuardConfig:
     """A reward constraint on the TrajeDi weight: J_i >= (1 - tolerance) J_ref (agents/guard.py)."""
 
-    mode: Literal["off", "lagrange", "gate"] = "off"
+    mode: Literal["off", "lagrange", "gate", "restore"] = "off"
     """'off': the weight is alpha (every existing config and result); 'lagrange': alpha_eff =
     alpha / (1 + lambda), lambda updated by projected gradient ascent on the constraint
-    violation; 'gate': alpha_eff = alpha while the constraint holds (slack >= 0), else 0."""
+    violation; 'gate': alpha_eff = alpha while the constraint holds (slack >= 0), else 0;
+    'restore': the repairing guard (`RestoreGuard`, docs/design.md §11): a fresh greedy
+    evaluation every `check_every` updates against a floor, and a member below it for
+    `patience` checks is restored to its last snapshot that met it, with alpha cut by
+    `alpha_cut`. The fields below marked 'restore' apply to this mode only."""
     reference: Literal["own_best"] = "own_best"
     """J_ref: 'own_best' = the running maximum of the member's own EMA return (what it could
     already do)."""
     tolerance: float = 0.03
     """Allowed relative drop below the reference, in [0, 1): the constraint is
-    J_hat >= J_ref - tolerance * |J_ref|. Our choice (not tuned)."""
+    J_hat >= J_ref - tolerance * |J_ref|; in mode 'restore' with floor 'best_eval', the floor's
+    drop below the best evaluation. Our choice (not tuned)."""
     lr: float = 0.3
     """Step of the multiplier per update on the normalised violation (c - J_hat) / scale, > 0.
     Our choice (tuned on the toy trees only, from 0.1 / 0.3 / 1.0; RESULTS.md, "The reward guard")."""
@@ -85,7 +99,40 @@ class TrajediGuardConfig:
     """Normaliser of the slack, so `lr` is scale-free: null = |J_ref| (the relative margin;
     floored at 1e-8), or a fixed finite > 0 return scale such as the game's perfect score."""
 
+    floor: Literal["fixed", "best_eval"] = "fixed"
+    """'restore': the floor of the greedy evaluation. 'fixed': `floor_value`, an absolute score
+    set from outside the run (e.g. 0.9 x the alpha-0 pool's mean member SP), so it cannot
+    drift; 'best_eval': (1 - tolerance) x the best greedy evaluation of this member so far
+    (fresh games on fixed decks, never replay)."""
+    floor_value: float | None = None
+    """'restore' with floor 'fixed': the floor, a finite score (required there)."""
+    check_every: int = 50
+    """'restore': learner updates between two greedy evaluations of the member, >= 1. Our
+    choice (not tuned): the cost per update is one evaluation / check_every."""
+    eval_games: int = 32
+    """'restore': greedy self-play games per evaluation, >= 1 (one batched call). Our choice."""
+    eval_seed: int = 999_983
+    """'restore': env seed of the evaluation games, >= 0: every check plays the same decks, so
+    two checks differ only by the weights. Away from the run's `eval.seed * 1000 + k` decks, so
+    the guard does not pick snapshots on the games the final evaluation reports."""
+    patience: int = 2
+    """'restore': consecutive checks below the floor before a restore, >= 1. Our choice."""
+    alpha_cut: float = 0.5
+    """'restore': factor on the member's alpha at each restore, in (0, 1] (after k restores the
+    weight is alpha x alpha_cut^k). Our choice (not tuned)."""
+
     def __post_init__(self) -> None:
+        if self.mode == "restore":
+            check(self.floor != "fixed" or (self.floor_value is not None
+                                            and math.isfinite(self.floor_value)), "floor_value",
+                  f"floor 'fixed' needs a finite floor_value (a score), got {self.floor_value}")
+        check(self.check_every >= 1, "check_every", f"must be >= 1, got {self.check_every}")
+        check(self.eval_games >= 1, "eval_games", f"must be >= 1, got {self.eval_games}")
+        check(0 <= self.eval_seed <= 2**32 - 1, "eval_seed",
+              f"must be in [0, 2^32 - 1], got {self.eval_seed}")
+        check(self.patience >= 1, "patience", f"must be >= 1, got {self.patience}")
+        check(math.isfinite(self.alpha_cut) and 0.0 < self.alpha_cut <= 1.0, "alpha_cut",
+              f"must be in (0, 1], got {self.alpha_cut}")
         check(math.isfinite(self.tolerance) and 0.0 <= self.tolerance < 1.0, "tolerance",
               f"must be in [0, 1), got {self.tolerance}")
         check(math.isfinite(self.lr) and self.lr > 0.0, "lr", f"must be finite and > 0, got {self.lr}")
@@ -123,8 +170,9 @@ class RewardGuard:
     docstring. ``update`` is called once per learner update with the returns just observed."""
 
     def __init__(self, cfg: TrajediGuardConfig, alpha: float, shape: Sequence[int] = ()):
-        if cfg.mode == "off":
-            raise ValueError("RewardGuard: mode 'off' has no guard (use the weight alpha)")
+        if cfg.mode in ("off", "restore"):
+            raise ValueError(f"RewardGuard: mode {cfg.mode!r} has no multiplier guard (use the "
+                             "weight alpha, or RestoreGuard)")
         if not (math.isfinite(alpha) and alpha >= 0.0):
             raise ValueError(f"RewardGuard: alpha must be finite and >= 0, got {alpha}")
         self.cfg, self.alpha, self.shape = cfg, float(alpha), tuple(int(s) for s in shape)
@@ -183,3 +231,122 @@ class RewardGuard:
         self.count = int(state["count"])
         self.estimate, self.reference, self.lam = (arrays["estimate"].copy(),
                                                    arrays["reference"].copy(), arrays["lam"].copy())
+
+
+@dataclass
+class RestoreDecision:
+    """What one `RestoreGuard.check` decided."""
+
+    keep: bool
+    """The evaluated weights met the floor: keep them (weights, target, optimiser) as the
+    member's last good snapshot."""
+    restore: bool
+    """The member has been below the floor for `patience` checks: load its last good snapshot."""
+    floor: float
+    """The floor this check was held to (NaN at the first check of floor 'best_eval')."""
+    estimate: float
+    """The greedy evaluation just made."""
+    weight: float
+    """The TrajeDi weight from now on: alpha x alpha_cut^restores once the member has met the
+    floor, 0 before."""
+    restores: int
+    """Restores so far (this one included)."""
+    updates_lost: int
+    """Updates undone by all restores so far (this one included), each counted once."""
+    lost: int
+    """Updates undone by this check's restore (0 without one)."""
+
+
+class RestoreGuard:
+    """The repairing guard of one member (mode 'restore'; docs/design.md §11). The member's
+    learner calls `check` every `check_every` updates with a fresh greedy evaluation of its
+    current weights and acts on the decision (keeps or restores its networks and optimiser);
+    the rule itself holds no weights. No torch, no Ray.
+
+    Per check, with E the evaluation and F the floor (fixed, or (1 - tolerance) x the best E so
+    far, taken before this E):
+
+        E >= F:  below <- 0, armed <- True, keep these weights as the last good (at update u)
+        E <  F:  below <- below + 1; if armed and below >= patience: restore the last good,
+                 restores += 1, alpha <- alpha x alpha_cut, below <- 0,
+                 updates lost += u - max(u_good, u_last_restore)   (each update counted once)
+
+    The TrajeDi weight is 0 until the member first meets the floor (there is nothing to restore
+    before that), then alpha x alpha_cut^restores.
+    """
+
+    def __init__(self, cfg: TrajediGuardConfig, alpha: float):
+        if cfg.mode != "restore":
+            raise ValueError(f"RestoreGuard: needs mode 'restore', got {cfg.mode!r}")
+        if not (math.isfinite(alpha) and alpha >= 0.0):
+            raise ValueError(f"RestoreGuard: alpha must be finite and >= 0, got {alpha}")
+        self.cfg, self.alpha = cfg, float(alpha)
+        self.checks = 0
+        self.armed = False
+        self.below = 0
+        self.restores = 0
+        self.updates_lost = 0
+        self.good_update = -1
+        self.last_restore = -1
+        self.best = math.nan
+        self.last_eval = math.nan
+        self.last_floor = math.nan
+
+    @property
+    def weight(self) -> float:
+        """The TrajeDi weight now."""
+        return self.alpha * self.cfg.alpha_cut ** self.restores if self.armed else 0.0
+
+    def floor(self) -> float:
+        """The floor the next evaluation is held to (NaN: none yet, the first 'best_eval' check)."""
+        if self.cfg.floor == "fixed":
+            return float(self.cfg.floor_value)  # type: ignore[arg-type]  # checked in the config
+        return self.best - self.cfg.tolerance * abs(self.best)
+
+    def due(self, num_updates: int) -> bool:
+        """A check is due after update `num_updates`."""
+        return num_updates > 0 and num_updates % self.cfg.check_every == 0
+
+    def check(self, estimate: float, num_updates: int) -> RestoreDecision:
+        """Fold in the greedy evaluation `estimate` of the weights after update `num_updates`."""
+        x = float(estimate)
+        if not math.isfinite(x):
+            raise ValueError(f"RestoreGuard.check: the evaluation must be finite, got {x}")
+        floor = self.floor()
+        met = not x < floor  # a NaN floor (nothing evaluated yet) is met
+        self.checks += 1
+        self.last_eval, self.last_floor = x, floor
+        self.best = x if math.isnan(self.best) else max(self.best, x)
+        restore, lost = False, 0
+        if met:
+            self.below, self.armed, self.good_update = 0, True, int(num_updates)
+        else:
+            self.below += 1
+            if self.armed and self.below >= self.cfg.patience:
+                # updates done since the kept snapshot or, after an earlier restore to it, since
+                # that restore (the ones before were undone and counted then)
+                restore = True
+                lost = int(num_updates) - max(self.good_update, self.last_restore)
+                self.last_restore = int(num_updates)
+                self.restores += 1
+                self.updates_lost += lost
+                self.below = 0
+        return RestoreDecision(keep=met, restore=restore, floor=floor, estimate=x,
+                               weight=self.weight, restores=self.restores,
+                               updates_lost=self.updates_lost, lost=lost)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything `check` and `weight` depend on, as plain Python numbers."""
+        return {"checks": self.checks, "armed": self.armed, "below": self.below,
+                "restores": self.restores, "updates_lost": self.updates_lost,
+                "good_update": self.good_update, "last_restore": self.last_restore, "best": self.best, "last_eval": self.last_eval,
+                "last_floor": self.last_floor}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore `state_dict()`'s output."""
+        self.checks, self.below = int(state["checks"]), int(state["below"])
+        self.armed = bool(state["armed"])
+        self.restores, self.updates_lost = int(state["restores"]), int(state["updates_lost"])
+        self.good_update, self.last_restore = int(state["good_update"]), int(state["last_restore"])
+        self.best, self.last_eval = float(state["best"]), float(state["last_eval"])
+        self.last_floor = float(state["last_floor"])

@@ -20,7 +20,9 @@ TD loss, so it carries the gradient), the others are their latest snapshots
 With the reward guard on (`TrajediConfig.guard`, agents/guard.py), alpha is
 replaced by alpha_eff = alpha / (1 + lambda_i) (or the 'gate' variant), which
 keeps member i's SP score above (1 - tolerance) times its own best so far;
-the guard observes the mean score of each SP batch (`sp_return`).
+the guard observes the mean score of each SP batch (`sp_return`). Guard mode 'restore'
+(agents/guard.py `RestoreGuard`) instead keeps the last networks and optimiser state that met a
+floor and restores them (`guard_check`, called by pbt/trainer.py with a greedy evaluation).
 
 Prioritized replay's importance weights (``Batch.is_weight``) scale each
 episode's TD term and enter the TrajeDi surrogate as its ``sample_weight``;
@@ -45,7 +47,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import torch
 
-from agents.guard import RewardGuard, TrajediGuardConfig
+from agents.guard import RestoreGuard, RewardGuard, TrajediGuardConfig
 from agents.losses import aux_loss, double_q_bootstrap, n_step_targets, sequence_priorities, td_loss
 from agents.r2d2 import NetworkConfig, RecurrentQNet, StackedQNets, network_meta, policy_log_probs
 from pbt.base.config import check, to_dict
@@ -54,6 +56,15 @@ from pbt.base.core import STEP_SPECS, Batch, Snapshot
 # Batches that arrive through Ray are read-only views into its object store; the learner
 # only reads them, so torch's warning about non-writable arrays does not apply.
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+
+
+JOIN_MAX_PAD = 0.0
+"""Largest fraction of padding sequence-steps with which `R2D2Learner._joint_forward` still runs
+the SP and XP batches in one pass (more: one pass each). 0: only batches of equal length join,
+so the joint pass never adds arithmetic. Measured (benchmarks/profile_update.py): at the
+512-unit Hanabi network 97 % of the update is matmul/LSTM kernels, so any padding costs more
+than the saved call; at the signalling game's size both batches almost always have the game's
+full length, so they join anyway."""
 
 
 @dataclass
@@ -187,12 +198,18 @@ class R2D2Learner:
     """
 
     def __init__(self, policy_id: int, n_members: int, obs_dim: int, num_actions: int,
-                 hand_size: int, net_cfg: NetworkConfig, cfg: LearnerConfig):
+                 hand_size: int, net_cfg: NetworkConfig, cfg: LearnerConfig,
+                 batch_weights: tuple[float, float] = (1.0, 1.0)):
         if n_members < 1 or not 0 <= policy_id <= n_members:
             raise ValueError(f"policy_id: must be in [0, {n_members}] (n_members = {n_members}), "
                              f"got {policy_id}")
         self.policy_id, self.n_members = policy_id, n_members
         self.net_cfg, self.cfg = net_cfg, cfg
+        # (SP, XP) weights of the two batches' TD + aux losses: 1:1, except the BR under
+        # population.br_weighting eq7 (pbt.schedule.batch_plan, docs/design.md §10)
+        if len(batch_weights) != 2 or min(batch_weights) < 0:
+            raise ValueError(f"batch_weights: expected two weights >= 0, got {batch_weights}")
+        self.batch_weights = {"sp": float(batch_weights[0]), "xp": float(batch_weights[1])}
         self.device = torch.device(cfg.device)
         self.is_member = policy_id < n_members
         self.generator = torch.Generator().manual_seed(cfg.seed)
@@ -203,7 +220,9 @@ class R2D2Learner:
             net = RecurrentQNet(obs_dim, num_actions, hand_size, net_cfg)
         self.net = net.to(self.device)
         self.target = copy.deepcopy(self.net).requires_grad_(False)
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+        # foreach: multi-tensor Adam and clipping, torch's default on CUDA (fewer kernel
+        # launches); on the CPU it gives the same bits as the per-tensor loop and about its speed
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, foreach=True)
         self.num_updates = 0
         self._member_nets: dict[int, tuple[int, RecurrentQNet]] = {}
         self._stacked: tuple[tuple[tuple[int, int], ...], StackedQNets] | None = None
@@ -212,7 +231,13 @@ class R2D2Learner:
         self._pinned: dict[str, tuple[torch.Tensor, Any]] = {}
         # The reward guard of the TrajeDi weight (members with the term on, guard mode not 'off').
         self.guard: RewardGuard | None = None
-        if self.trajedi_on and cfg.trajedi.guard.mode != "off":
+        # the repairing guard (mode 'restore'): its rule, and the last good networks and
+        # optimiser state it restores (CPU copies; None until a check meets the floor)
+        self.restorer: RestoreGuard | None = None
+        self._good: dict[str, Any] | None = None
+        if self.trajedi_on and cfg.trajedi.guard.mode == "restore":
+            self.restorer = RestoreGuard(cfg.trajedi.guard, cfg.trajedi.alpha)
+        elif self.trajedi_on and cfg.trajedi.guard.mode != "off":
             self.guard = RewardGuard(cfg.trajedi.guard, cfg.trajedi.alpha)
 
     # ------------------------------------------------------------------ public
@@ -249,22 +274,28 @@ class R2D2Learner:
         # gathered here and comes back in one transfer at the end: no other host-device sync.
         prios: dict[str, torch.Tensor] = {}
         logs: list[tuple[str, torch.Tensor]] = []
+        parts = []
         for name, batch in (("sp", sp_batch), ("xp", xp_batch)):
             if batch is None:
                 continue
             trajedi_batch = name == "sp" and with_trajedi
             self._check_batch(batch, name, weights=trajedi_batch)
             seqs, dev = self._sequences(batch, all_seats=trajedi_batch, name=name)
-            q, aux_logits, _ = self.net(seqs.obs, seqs.legal)  # [T, K, A]
-            td, td_x = self._td_terms(seqs, q)
-            total = total + td
+            parts.append((name, batch, seqs, dev, trajedi_batch))
+        # one online and one target pass over both batches (`_joint_forward`)
+        passes = self._joint_forward([p[2] for p in parts])
+        for (name, batch, seqs, dev, trajedi_batch), (q, aux_logits, q_tgt) in zip(
+                parts, passes, strict=True):
+            td, td_x = self._td_terms(seqs, q, q_tgt)
+            bw = self.batch_weights[name]  # 1.0 but for an eq7 BR; 1.0 keeps the graph as it was
+            total = total + (td if bw == 1.0 else bw * td)
             q_taken = q.detach().gather(-1, seqs.action[..., None]).squeeze(-1)
             logs += [("td", td.detach()), ("q_sum", (q_taken * seqs.train).sum()),
                      ("q_count", seqs.train.sum())]
             prios[name] = self._priorities(batch, seqs, td_x["td_abs"])
             if aux_logits is not None and self.cfg.aux_weight > 0.0:
                 al, ax = aux_loss(aux_logits, seqs.aux, seqs.aux_mask, sync=False)
-                total = total + self.cfg.aux_weight * al
+                total = total + (bw * self.cfg.aux_weight) * al
                 logs += [("aux", al.detach()), ("aux_correct", ax["aux_correct"]),
                          ("aux_count", ax["aux_count"])]
             if trajedi_batch:
@@ -275,7 +306,8 @@ class R2D2Learner:
                 logs += [(k, v) for k, v in tx.items() if _is_scalar(v)]
         self.opt.zero_grad(set_to_none=True)
         total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.max_grad_norm)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.max_grad_norm,
+                                                   foreach=True)
         self.opt.step()
         self.num_updates += 1
         synced = self.num_updates % self.cfg.target_sync == 0
@@ -305,6 +337,8 @@ class R2D2Learner:
             "opt": _to_cpu(self.opt.state_dict()), "num_updates": self.num_updates,
             "generator": self.generator.get_state(),
             **({"guard": self.guard.state_dict()} if self.guard is not None else {}),
+            **({"restore_guard": {**self.restorer.state_dict(), "good": self._good}}
+               if self.restorer is not None else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -326,6 +360,50 @@ class R2D2Learner:
                              "holds reward-guard state, this learner's guard is off"))
         if self.guard is not None:
             self.guard.load_state_dict(state["guard"])
+        if (self.restorer is None) != ("restore_guard" not in state):
+            raise ValueError("load_state_dict: " + ("the state has no restore-guard state, this "
+                             "learner's guard mode is 'restore'" if self.restorer is not None
+                             else "the state holds restore-guard state, this learner's guard "
+                             "mode is not 'restore'"))
+        if self.restorer is not None:
+            self.restorer.load_state_dict(state["restore_guard"])
+            self._good = state["restore_guard"]["good"]
+
+    def guard_due(self) -> bool:
+        """The repairing guard wants a greedy evaluation of the weights now (mode 'restore')."""
+        return self.restorer is not None and self.restorer.due(self.num_updates)
+
+    def guard_check(self, estimate: float) -> dict[str, float]:
+        """Hand the repairing guard the greedy evaluation `estimate` of the current weights and
+        act on its decision: weights that meet the floor become the last good snapshot (online
+        and target network and optimiser state, copied to the CPU); a restore loads that
+        snapshot back. `num_updates` is not rewound, so the next snapshot published is a new
+        version (docs/design.md §11). Returns the guard's scalars plus "restored" (1.0 / 0.0)
+        and "updates_lost_now"."""
+        if self.restorer is None:
+            raise ValueError("guard_check: this learner's guard mode is not 'restore'")
+        d = self.restorer.check(estimate, self.num_updates)
+        if d.keep:
+            cpu = lambda sd: {k: v.detach().to("cpu", copy=True) for k, v in sd.items()}  # noqa: E731
+            self._good = {"net": cpu(self.net.state_dict()), "target": cpu(self.target.state_dict()),
+                          "opt": copy.deepcopy(_to_cpu(self.opt.state_dict()))}
+        if d.restore:
+            assert self._good is not None  # a restore needs a check that met the floor
+            self.net.load_state_dict(self._good["net"])
+            self.target.load_state_dict(self._good["target"])
+            self.opt.load_state_dict(copy.deepcopy(self._good["opt"]))
+        return {**self._restore_scalars(), "restored": float(d.restore),
+                "updates_lost_now": float(d.lost)}
+
+    def _restore_scalars(self) -> dict[str, float]:
+        """The repairing guard's state for the logger (TensorBoard: trajedi/alpha_eff,
+        trajedi/guard_estimate = the last evaluation, trajedi/guard_reference = its floor,
+        learner/guard_restores, learner/guard_updates_lost)."""
+        r = self.restorer
+        assert r is not None
+        return {"alpha_eff": r.weight, "guard_estimate": r.last_eval,
+                "guard_reference": r.last_floor, "guard_restores": float(r.restores),
+                "guard_updates_lost": float(r.updates_lost)}
 
     # ---------------------------------------------------------------- internals
 
@@ -340,6 +418,9 @@ class R2D2Learner:
         update), so a lag of a few snapshots is small against its own time scale, and the
         reference is formed from the same kind of data, so the lag largely cancels in the slack.
         """
+        if self.restorer is not None:
+            out.update(self._restore_scalars())
+            return self.restorer.weight
         if self.guard is None:
             return self.cfg.trajedi.alpha
         g = self.guard.update(sp_return(sp_batch))
@@ -464,9 +545,60 @@ class R2D2Learner:
             aux_mask=seq(dev["aux_mask"], torch.bool) & train[..., None],
             cols=cols, all_seats=all_seats), dev
 
-    def _td_terms(self, seqs: _Seqs, q: torch.Tensor) -> tuple[torch.Tensor, dict[str, Any]]:
+    def _joint_forward(self, seqs: Sequence[_Seqs]
+                       ) -> list[tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]]:
+        """(q [T_i, K_i, A], aux_logits [T_i, K_i, H, 3] or None, q_target [T_i, K_i, A]) of
+        each batch's sequences, from one online and one target pass over all of them.
+
+        The batches sit side by side along K (the shorter padded at its end with zero
+        observations and only the no-op legal) and each output is sliced back. The LSTM is
+        causal and every column is its own sequence, so a slice is exactly that batch's own
+        forward pass up to float order: the batched GEMMs, and in the backward pass the
+        weight gradients summed over both batches' rows at once (tests/test_learner_joint.py
+        compares both against separate passes). One LSTM call instead of one per batch is
+        what pays at small sizes, where each call's fixed cost dominates. The padding is wasted
+        arithmetic, so batches whose lengths differ by more than `JOIN_MAX_PAD` of the joint
+        pass's sequence-steps run separately (as before): at Hanabi sizes the arithmetic, not
+        the per-call cost, is the update (benchmarks/profile_update.py)."""
+        T = max(s.obs.shape[0] for s in seqs)
+        pad_steps = sum((T - s.obs.shape[0]) * s.obs.shape[1] for s in seqs)
+        if len(seqs) == 1 or pad_steps > JOIN_MAX_PAD * T * sum(s.obs.shape[1] for s in seqs):
+            out = []
+            for s in seqs:
+                q, aux, _ = self.net(s.obs, s.legal)
+                with torch.no_grad():
+                    q_tgt, _, _ = self.target(s.obs, s.legal)
+                out.append((q, aux, q_tgt))
+            return out
+
+        def pad(x: torch.Tensor, noop: bool = False) -> torch.Tensor:
+            if x.shape[0] == T:
+                return x
+            fill = x.new_zeros(T - x.shape[0], *x.shape[1:])
+            if noop:
+                fill[..., -1] = True
+            return torch.cat([x, fill])
+
+        obs = torch.cat([pad(s.obs) for s in seqs], dim=1)  # [T, K, D]
+        legal = torch.cat([pad(s.legal, noop=True) for s in seqs], dim=1)  # [T, K, A]
+        q, aux, _ = self.net(obs, legal)
         with torch.no_grad():
-            q_tgt, _, _ = self.target(seqs.obs, seqs.legal)
+            q_tgt, _, _ = self.target(obs, legal)
+        out, at = [], 0
+        for s in seqs:
+            t, k = s.obs.shape[0], s.obs.shape[1]
+            out.append((q[:t, at:at + k], None if aux is None else aux[:t, at:at + k],
+                        q_tgt[:t, at:at + k]))
+            at += k
+        return out
+
+    def _td_terms(self, seqs: _Seqs, q: torch.Tensor, q_tgt: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, dict[str, Any]]:
+        """The TD loss of `seqs` from the online q [T, K, A] and the target network's q_tgt
+        (computed here when not given)."""
+        if q_tgt is None:
+            with torch.no_grad():
+                q_tgt, _, _ = self.target(seqs.obs, seqs.legal)
         boot = double_q_bootstrap(q, q_tgt)
         target = n_step_targets(seqs.reward, boot, seqs.length, self.cfg.discount, self.cfg.n_step)
         q_taken = q.gather(-1, seqs.action[..., None]).squeeze(-1)  # [T, K]

@@ -16,6 +16,13 @@ Usage::
     python benchmarks/bench_learner.py [--hidden 128] [--lstm-layers 2] [--batch 32]
         [--reps 5] [--threads 0] [--device cpu]
 
+With ``--config PATH`` it instead times the real updates of that config's learners (member
+with its TrajeDi term, BR, independent) on batches from the config's own game, one torch
+thread, and prints one JSON line of ms and process-CPU ms per update (see
+benchmarks/learner_serve.py; benchmarks/bench_learner_ab.py compares an old checkout)::
+
+    python benchmarks/bench_learner.py --config configs/zsc/trajedi.yaml [--reps 30]
+
 The last line is a JSON object. Numbers on a loaded machine are noisy; with
 --threads 1 the "_cpu" (process CPU time) figures are the steadier ones there.
 """
@@ -24,7 +31,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -108,6 +117,11 @@ def acting_rate(net_cfg: NetworkConfig, B: int, device: str, rng: np.random.Gene
 
 
 def main() -> None:
+    if "--config" in sys.argv[1:]:  # the real learners of a config: benchmarks/learner_serve.py
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import learner_serve
+
+        sys.exit(learner_serve.main(sys.argv[1:]))
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--hidden", type=int, default=128, help="ff and LSTM units")
     ap.add_argument("--lstm-layers", type=int, default=2)

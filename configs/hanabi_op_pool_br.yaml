@@ -68,6 +68,7 @@ population:
   train_br: true
   xp_weight: 1.0
   br_sp_weight: 1.0
+  br_weighting: equal   # BR SP:XP 1:1, as before this key existed (eq7: n:1)
 rollout:
   num_workers: 40
   games_per_worker: 160

@@ -1,6 +1,7 @@
 # Figure 4 (section 5.2): a common best response (BR) to a TrajeDi population in a one-step
 # cooperative matrix game. Values only; keys documented in launch/matrix_game.py
 # (MatrixGameConfig). Run: python launch/matrix_game.py  (about a minute on 2 cores)
+# Exact expected gradients over alpha x init sigma: python launch/matrix_game_sweep.py --set gradients=exact
 #
 # The payoff matrix (row player = seat 0 picks a row, column player = seat 1 a column, both
 # get the entry). The paper's Figure 4a is an image that did not survive extraction; this
@@ -33,6 +34,7 @@ population_size: 2      # paper: populations of two agents (+ the BR)
 alpha: 1.0              # not given by the paper; JSD <= log 2 ~ 0.69 is then on the payoff's scale
 gamma: 1.0              # one-step game: the paper notes gamma does not matter there
 estimator: tangent      # eq. 6, the paper's estimator ("exact" = docs/design.md §6)
+gradients: sampled      # REINFORCE on sampled games; "exact": the expected gradient, by enumeration
 
 # Not given by the paper (our choices; the same optimiser as the tree experiment):
 init_sigma: 1.0         # random init: logits ~ N(0, 1)

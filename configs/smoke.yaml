@@ -34,6 +34,7 @@ replay:
 population:
   n_members: 2
   train_br: true
+  br_weighting: equal   # BR SP:XP 1:1, as before this key existed (eq7: n:1)
 rollout:
   num_workers: 2
   games_per_worker: 16

@@ -2,7 +2,7 @@
 
 A training run's config (`pbt.pool_config.PoolConfig`) names its game in
 ``game`` ("hanabi", the default: the ``env`` section; "signal": the
-``signal`` section). Every component that needs an env (rollout workers,
+``signal`` section; "matrix": the ``matrix`` section, envs/matrix_env.py). Every component that needs an env (rollout workers,
 evaluation, `launch/evaluate.py`, benchmarks) calls `make_vec_env` with
 that run config or with the selected game's own config (`game_config`), so
 adding a game means adding it here only.
@@ -15,22 +15,24 @@ from __future__ import annotations
 from typing import Any, Literal, Mapping, Union
 
 from envs.hanabi import HanabiConfig, HanabiVecEnv
+from envs.matrix_env import MatrixEnvConfig, MatrixVecEnv
 from envs.signal_game import SignalGameConfig, SignalGameVecEnv
 from envs.vec_env import VecEnv
 from pbt.base.config import ConfigError, from_dict
 
-Game = Literal["hanabi", "signal"]
-EnvConfig = Union[HanabiConfig, SignalGameConfig]
+Game = Literal["hanabi", "signal", "matrix"]
+EnvConfig = Union[HanabiConfig, SignalGameConfig, MatrixEnvConfig]
 """The config of one game's env."""
 
 # game name -> (its section of a run config, its config class)
-GAMES: dict[str, tuple[str, type]] = {"hanabi": ("env", HanabiConfig), "signal": ("signal", SignalGameConfig)}
+GAMES: dict[str, tuple[str, type]] = {"hanabi": ("env", HanabiConfig), "signal": ("signal", SignalGameConfig),
+                                      "matrix": ("matrix", MatrixEnvConfig)}
 
 
 def game_config(cfg: Any) -> EnvConfig:
     """The env config `cfg` selects: `cfg` itself if it is a game's config, else the section
     its ``game`` names (a run config: ``cfg.env`` for hanabi, ``cfg.signal`` for signal)."""
-    if isinstance(cfg, (HanabiConfig, SignalGameConfig)):
+    if isinstance(cfg, (HanabiConfig, SignalGameConfig, MatrixEnvConfig)):
         return cfg
     game = getattr(cfg, "game", None)
     if game not in GAMES:
@@ -40,7 +42,7 @@ def game_config(cfg: Any) -> EnvConfig:
 
 
 def game_name(env_cfg: EnvConfig) -> Game:
-    """'hanabi' or 'signal': the game an env config is for."""
+    """'hanabi', 'signal' or 'matrix': the game an env config is for."""
     for name, (_, cls) in GAMES.items():
         if isinstance(env_cfg, cls):
             return name  # type: ignore[return-value]
@@ -63,4 +65,6 @@ def make_vec_env(cfg: Any, num_games: int, seed: int) -> VecEnv:
     env_cfg = game_config(cfg)
     if isinstance(env_cfg, SignalGameConfig):
         return SignalGameVecEnv(env_cfg, num_games, seed)
+    if isinstance(env_cfg, MatrixEnvConfig):
+        return MatrixVecEnv(env_cfg, num_games, seed)
     return HanabiVecEnv(env_cfg, num_games, seed)

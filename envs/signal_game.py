@@ -30,11 +30,15 @@ round, strictly more than the reveal's 3, so self-play learns a code; two
 independently trained agents almost surely learned different codes and, in
 cross-play, guess right 1/K of the time (E[fixed points of a random
 permutation] = 1 of K cards): 4/3 a round, far below both. The reveal's 3 is
-guaranteed with any partner that reads a revealed card, so a best response to
-a pool of members with different codes can serve them all only with the
-reveal; the cost (1 of 4) is small enough to beat 4/3 and large enough that
-self-play prefers a code. The reveal shows the true card, which no relabelling
-of signals changes: the grounded signal.
+guaranteed with any partner that reads a revealed card; the cost (1 of 4) is
+small enough to beat 4/3 and large enough that self-play prefers a code. The
+reveal shows the true card, which no relabelling of signals changes: the
+grounded signal. It is NOT the best response to a pool on different codes:
+an exact analysis of eq. 7 (``launch/eq7_table.py --game signal``,
+docs/signal_game.md) shows that a best response with memory identifies its
+partner's code in round 1 and plays it in round 2, beating the reveal, and
+that no two codes share a best response, so on this game diversity always
+costs cross-play (the game is kept as the control for that case).
 
 Observation of seat s (D bits; sections in this order, `SignalGameVecEnv.sections`):
 

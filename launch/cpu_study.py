@@ -20,7 +20,11 @@ Then, with `launch/evaluate.py`:
 and writes OUT/summary.json and prints, per method, the Table 1 figures, the intra-pool XP / SP
 ratio and the pool's final JSD estimate (TensorBoard's `trajedi/jsd_mean`; logged when TrajeDi
 is on or `learner.trajedi.monitor` is true), and the BR-vs-BR difference in units of its
-standard error.
+standard error. Every XP SE is a delete-one-seed jackknife (`pbt.analysis.cluster_jackknife`:
+deleting a seed drops every pair with its agent, so pairs that share an agent are not counted
+as independent); the difference's SE deletes each seed from both methods at once
+(`pbt.analysis.jackknife_difference`). The older over-pairs SEs stay beside them as
+``se_pairs`` / ``se_diff_pairs``.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import subprocess
 import sys
 import time
@@ -81,9 +86,12 @@ def _mean(xs: list[float]) -> float | None:
 def summarise(out: Path, labels: dict[str, str], seeds: list[int]) -> dict[str, Any]:
     """Table 1 figures, intra-pool XP / SP and JSD per method, from the evaluation outputs."""
     table = json.loads((out / "eval" / "results.json").read_text())["methods"]
+    jack = {}
     summary: dict[str, Any] = {}
     for method, label in labels.items():
         entry: dict[str, Any] = {"config": label, "table1": table[label]["summary"]}
+        if table[label]["summary"]["xp"] is not None:
+            jack[method] = method_jackknife(table[label])
         intra, jsd = [], []
         for seed in seeds:
             run = out / f"{label}_s{seed}"
@@ -102,12 +110,42 @@ def summarise(out: Path, labels: dict[str, str], seeds: list[int]) -> dict[str, 
         summary[method] = entry
     if {"trajedi", "pool_br"} <= summary.keys():
         a, b = (summary[m]["table1"]["xp"] for m in ("trajedi", "pool_br"))
-        if a and b and a["se"] is not None and b["se"] is not None:
-            se = math.sqrt(a["se"] ** 2 + b["se"] ** 2)
-            summary["trajedi_minus_pool_br_xp"] = {
-                "diff": a["mean"] - b["mean"], "se_diff": se,
-                "z": (a["mean"] - b["mean"]) / se if se > 0 else None}
+        if a and b:
+            # the SE of the difference: a delete-one-seed jackknife over both methods at once
+            # (pbt.analysis.jackknife_difference); the old one, from the pair SEs, beside it
+            diff, se = _jackknife_diff(jack["trajedi"], jack["pool_br"])
+            entry = {"diff": a["mean"] - b["mean"], "se_diff": se,
+                     "z": diff / se if se is not None and se > 0 else None}
+            if a.get("se_pairs") is not None and b.get("se_pairs") is not None:
+                entry["se_diff_pairs"] = math.sqrt(a["se_pairs"] ** 2 + b["se_pairs"] ** 2)
+            summary["trajedi_minus_pool_br_xp"] = entry
     return summary
+
+
+def run_seed(run: str) -> str:
+    """The seed of a study run from its name (``<method>_s<seed>``), else the name itself:
+    the cluster the jackknife deletes, the same label in every method."""
+    m = re.search(r"_s(\d+)$", run)
+    return m.group(1) if m else run
+
+
+def method_jackknife(entry: dict[str, Any]):
+    """The XP jackknife over seeds of one method's evaluate.py results.json entry."""
+    sys.path.insert(0, str(REPO))
+    import numpy as np
+
+    from pbt import analysis
+
+    matrix = np.array([[np.nan if x is None else x for x in row] for row in entry["xp_matrix"]])
+    return analysis.xp_jackknife(matrix, [run_seed(a["run"]) for a in entry["agents"]])
+
+
+def _jackknife_diff(a: Any, b: Any) -> tuple[float, float | None]:
+    sys.path.insert(0, str(REPO))
+    from pbt import analysis
+
+    diff, se = analysis.jackknife_difference(a, b)
+    return diff, (se if math.isfinite(se) else None)
 
 
 def print_summary(summary: dict[str, Any]) -> None:
@@ -127,8 +165,9 @@ def print_summary(summary: dict[str, Any]) -> None:
               f"| {fmt(e['jsd_final_mean'], 3)} |")
     d = summary.get("trajedi_minus_pool_br_xp")
     if d:
-        print(f"TrajeDi BR XP - pool BR XP = {d['diff']:.3f} +- {d['se_diff']:.3f} "
-              f"({fmt(d['z'])} standard errors)")
+        print(f"TrajeDi BR XP - pool BR XP = {d['diff']:.3f} +- {fmt(d['se_diff'], 3)} "
+              f"({fmt(d['z'])} jackknife standard errors; over pairs: +- "
+              f"{fmt(d.get('se_diff_pairs'), 3)})")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,7 +4,8 @@ Usage::
 
     python launch/evaluate.py --method trajedi runs/a runs/b --method pool_br runs/c runs/d \\
         [--games 1000] [--seed 0] [--out DIR] [--agents auto|br|members] \\
-        [--address ADDR] [--batch 256] [--threads N] [--device cpu|cuda|auto]
+        [--address ADDR] [--batch 256] [--threads N] [--device cpu|cuda|auto] \\
+        [--partner hle-simple] [--partner hle-random]
 
 Each path is a checkpoint directory (``.../checkpoints/ckpt-<tag>``) or a run
 directory (its latest complete checkpoint is used). The agents of a run
@@ -28,12 +29,21 @@ Writes, under ``--out``:
 - ``table.csv``: one row per method, columns of `pbt.analysis.table_rows`;
 - ``results.json``: per method its agents (checkpoint, role, network, SP
   stats, conditional action matrix), every pairing's stats, the XP matrix,
-  and the SP / XP summary (`pbt.analysis.ScoreStats`: ``se`` over agents /
-  unordered pairs of agents, both seat orders pooled; ``se_games`` over all games);
+  and the SP / XP summary (`pbt.analysis.ScoreStats`: ``se`` over agents (SP) / a
+  delete-one-run jackknife of the mean over unordered pairs of agents, both seat orders
+  pooled (XP), with ``se_pairs`` the SE over those pairs; ``se_games`` over all games);
 - ``xp_<method>.png``: the XP matrix (row = seat 0, diagonal = SP);
 - ``actions_<method>_<agent>.png``: P(a_{t+1} | a_t) from the agent's SP
   games, full matrix and the Figure 5 quadrant (rows hints, columns
   discards/plays).
+
+- with ``--partner NAME`` (``hle-simple``, ``hle-random``: HLE's SimpleAgent and
+  RandomAgent; repeatable): every agent of every method also plays ``--games`` games with that
+  partner in each seat order (`pbt.partners`, in this process even with Ray), on the decks of
+  the SP games; results.json gets per method ``partners.<NAME>`` (per agent and seat order,
+  the summary over agents, the partner's own self-play on the same decks), table.csv the
+  ``<name>_*`` columns (``hle_simple_mean``, ...), and ``partners.png`` the scores beside SP
+  and XP. A game the partners cannot play (the signalling game) is refused before any game;
 
 and prints the table (mean +/- one standard error, bomb-out and perfect-game
 rates). Exit status 2 with a one-line message for bad input. The loading, playing and
@@ -43,7 +53,9 @@ writing are `pbt.report`'s; this file is the command line.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -58,14 +70,17 @@ from pbt import analysis  # noqa: E402
 from pbt.base.config import ConfigError  # noqa: E402
 from pbt.checkpoint import CheckpointError  # noqa: E402
 from pbt.evaluation import MAX_SEED  # noqa: E402
+from pbt.partners import PARTNERS, format_partner_table, partner_rows  # noqa: E402
 from pbt.preflight import InputError, check_writable_dir  # noqa: E402
 from pbt.report import (  # noqa: E402
     AGENT_MODES,
     EvaluateError,
+    check_partners,
     load_method,
     method_pairs,
     one_line,
     play_methods,
+    play_partners,
     write_outputs,
 )
 from pbt.report import weights_digest as weights_digest  # noqa: E402  (callers that import it from here)
@@ -123,11 +138,18 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu",
                    help="where the networks act: cpu (default), cuda, or auto (cuda when available); "
                         "with Ray, cuda makes each pairing's task reserve one GPU")
+    p.add_argument("--partner", action="append", choices=tuple(PARTNERS), default=[],
+                   help="also play every agent with this HLE agent, --games games in each seat "
+                        "order (repeatable)")
     args = p.parse_args(argv)
     for spec in args.method:
         if len(spec) < 2:
             p.error(f"--method {spec[0]}: give the method's name then at least one checkpoint path")
     names = [spec[0] for spec in args.method]
+    for name in names:  # a name is part of its figures' file names: "a b" and "a_b" would clash
+        if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}", name):
+            p.error(f"--method {name!r}: a method name names its files; use up to 100 letters, "
+                    "digits, '_', '-', '.' (not leading)")
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         p.error(f"--method: name {dup[0]!r} given more than once")
@@ -137,8 +159,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         p.error(f"--seed: must be in [0, {MAX_SEED}], got {args.seed}")
     if args.batch < 1:
         p.error(f"--batch: must be >= 1, got {args.batch}")
-    if args.threads < 0:
-        p.error(f"--threads: must be >= 0, got {args.threads}")
+    if not 0 <= args.threads <= 1024:  # torch crashes at ~10^5 threads
+        p.error(f"--threads: must be in [0, 1024], got {args.threads}")
     return args
 
 
@@ -155,6 +177,8 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
         raise InputError("--device cuda: torch sees no CUDA device on this machine "
                          "(torch.cuda.is_available() is false); use cpu or auto")
     methods = [load_method(spec[0], spec[1:], args.agents) for spec in args.method]
+    partners = list(dict.fromkeys(getattr(args, "partner", None) or []))
+    check_partners(methods, partners)  # before any game
     if args.threads:
         torch.set_num_threads(args.threads)
     address = args.address or os.environ.get("RAY_ADDRESS")
@@ -171,6 +195,7 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
                 ray.init(include_dashboard=False)
             started = True
     k_total = sum(len(method_pairs(len(m.agents))) for m in methods) * args.games
+    k_total += sum(2 * len(m.agents) for m in methods) * len(partners) * args.games
     for m in methods:
         print_fn(f"{m.name}: {len(m.agents)} agents ({', '.join(a.label for a in m.agents)}), "
                  f"{len(method_pairs(len(m.agents)))} pairings x {args.games} games")
@@ -179,6 +204,8 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
     try:
         results = play_methods(methods, args.games, args.seed, args.batch, use_ray, bar.add,
                                device=args.device)
+        partner_results, partner_ref = play_partners(methods, partners, args.games, args.seed,
+                                                     args.batch, bar.add, device=args.device)
     finally:
         bar.done()
         if started:
@@ -188,10 +215,10 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
     wall = time.monotonic() - t0
     args_json = {"games": args.games, "seed": args.seed, "agents": args.agents, "batch": args.batch,
                  "device": args.device,
-                 "ray": bool(use_ray), "wall_s": wall,
+                 "ray": bool(use_ray), "wall_s": wall, "partners": partners,
                  "methods_given": {spec[0]: list(spec[1:]) for spec in args.method}}
     out = Path(args.out)
-    rows, path = write_outputs(methods, results, out, args_json)
+    rows, path = write_outputs(methods, results, out, args_json, partner_results, partner_ref)
     pm = "\u00b1"
     enc = getattr(sys.stdout, "encoding", None) or "ascii"
     try:
@@ -202,6 +229,15 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
     print_fn(analysis.format_table(rows, pm=pm))
     print_fn(f"({pm} one standard error over agents for SP, over unordered pairs of different "
              f"agents (both seat orders) for XP; {args.games} games each; bomb = lost the last life token)")
+    if partners:
+        report = json.loads(path.read_text())
+        lines = [partner_rows(m.name, p, report["methods"][m.name]["partners"][p])
+                 for p in partners for m in methods]
+        print_fn("")
+        print_fn(format_partner_table(lines, pm=pm))
+        print_fn(f"(with HLE partners: {pm} one standard error over agents, SE(GAMES) over all games; "
+                 f"each agent {args.games} games in each seat order; PARTNER SP = the partner with "
+                 f"itself on the same decks)")
     print_fn(f"wrote {out / 'table.csv'}, {path} and figures in {out} ({wall:.1f}s of games)")
     return {"rows": rows, "results": path}
 

@@ -16,18 +16,22 @@ change what a resume allows, see pbt.pool_config.RESUME_MAY_CHANGE) and continue
 run directory that holds the checkpoint (`--logdir` continues elsewhere). Everything is
 checked before anything is written: a rejected resume leaves the run directory as it was.
 A damaged newest checkpoint is refused, naming the intact older one to resume explicitly.
-One run at a time holds a run directory (`<logdir>/.lock`); Ctrl-C stops the run between
-two loop iterations, writes a checkpoint (Ctrl-C again to stop at once) and says what
-there is to resume from.
+One run at a time holds a run directory (`<logdir>/.lock`), and a fresh run never goes
+into a directory that holds a run (resume it, or choose another --logdir). Ctrl-C, SIGTERM
+and SIGHUP stop the run between two loop iterations, write a checkpoint (once more to stop
+at once) and say what there is to resume from.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
+from launch import _startup  # first: Ctrl-C while torch and Ray load is one line
 from pbt.base import layout
 from pbt.base.config import ConfigError, describe, load_config, load_yaml
 from pbt.checkpoint import (
@@ -41,7 +45,9 @@ from pbt.checkpoint import (
 )
 from pbt.placement import PlacementError
 from pbt.pool_config import PoolConfig
-from pbt.preflight import InputError, check_run, check_writable_dir
+from pbt.preflight import InputError, check_run, check_run_dir, cli_path
+from pbt.runner import STOP_SIGNALS, Interrupted
+from pbt.tb_logger import TBWriteError
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "local.yaml"
 CHECKPOINTS = layout.CHECKPOINTS_DIR  # <logdir>/checkpoints/ckpt-*
@@ -93,10 +99,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--config", type=Path, default=None,
                    help="YAML config (default: the config of the --resume checkpoint, else "
                         "configs/local.yaml)")
-    p.add_argument("--logdir", type=Path, default=None,
+    p.add_argument("--logdir", default=None,
                    help="run directory (default: the run directory of the --resume checkpoint, "
                         "else runs/<name>-<time>)")
-    p.add_argument("--resume", type=Path, default=None,
+    p.add_argument("--resume", default=None,
                    help="run directory or checkpoint to continue from (counters continue exactly)")
     p.add_argument("--address", default=None,
                    help="Ray cluster address ('auto' inside a cluster); default: start local Ray")
@@ -107,16 +113,40 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _raise_interrupted(signum: int, frame: object) -> None:
+    raise Interrupted(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _startup.main_started()
     args = parse_args(argv)
     if args.describe_config:
         print(describe(PoolConfig))
         return 0
+    # SIGTERM and SIGHUP stop the run as Ctrl-C does: before the loop (while checking and
+    # building) and after it they interrupt like a KeyboardInterrupt, so the lock is released
+    # and the line below says what there is to resume; inside the loop the runner's
+    # StopOnInterrupt finishes the iteration and writes a checkpoint first
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, _raise_interrupted) for sig in STOP_SIGNALS
+                    if sig != signal.SIGINT}
+        previous[signal.SIGINT] = signal.getsignal(signal.SIGINT)
+    try:
+        return _main(args)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+
+def _main(args: argparse.Namespace) -> int:
     overrides = list(args.overrides)
     if args.runtime:
         overrides.append(f"runtime={args.runtime}")
     logdir: Path | None = None  # once known: where an interrupted run's checkpoints are
     try:
+        args.logdir = cli_path(args.logdir, "--logdir")
+        args.resume = cli_path(args.resume, "--resume")
         run_dir = ckpt = None
         source: Path | dict = args.config or DEFAULT_CONFIG
         where = str(source)
@@ -134,9 +164,12 @@ def main(argv: list[str] | None = None) -> int:
                 source, where = read_manifest(ckpt)["config"], str(ckpt / MANIFEST)
         cfg = load_config(PoolConfig, source, overrides=overrides)
         logdir = args.logdir or run_dir or Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-        # before anything is built: the run fits this machine, and its directory is writable
+        # before anything is built: the run fits this machine, every path it writes is
+        # usable, and no other run lives in its directory
         check_run(cfg, args.address)
-        check_writable_dir(logdir, "--logdir")
+        check_run_dir(logdir, "--logdir", resume=ckpt,
+                      resume_run_dir=layout.RunLayout.of_checkpoint(ckpt).root
+                      if ckpt is not None and layout.RunLayout.of_checkpoint(ckpt) else None)
         print(f"config {where}")
         if cfg.runtime == "serial":
             from pbt.runner import SerialRunner
@@ -147,14 +180,20 @@ def main(argv: list[str] | None = None) -> int:
 
             runner = RayRunner(cfg, logdir, resume=ckpt, address=args.address)
         runner.run()
-    except (ConfigError, CheckpointError, PlacementError, InputError) as err:
+    except (ConfigError, CheckpointError, PlacementError, InputError, TBWriteError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as err:
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:  # one more quick Ctrl-C must not cut this line short
+                signal.signal(sig, signal.SIG_IGN)
         print(interrupted(logdir), file=sys.stderr)
-        return 130
+        return 128 + getattr(err, "signum", signal.SIGINT)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # a Ctrl-C after main's own handling (on the way out)
+        sys.exit(130)

@@ -15,6 +15,13 @@ games in each seat order; a cross-play game's log-probability is the row owner's
 column owner's, so both get their part of the gradient. The TrajeDi term of member i uses its
 own SP samples only (`agents.tabular.population_trajedi_loss`).
 
+With ``gradients: exact`` there is no sampling: every scheme ascends its exact expected
+objective, eq. 7 summed over runs (`exact_objective`: expected returns and JSD_gamma, or its
+tangent bound, by enumeration of the 12 joint actions), so the gradient is the expectation of
+the sampled one and each run is deterministic given its initial logits. This separates the
+method from the sampling noise (issue 20; `launch/matrix_game_sweep.py` runs the alpha x sigma
+table).
+
 Evaluation is exact (expected payoffs from the policy tables, no sampling), of the scheme's
 output agent (the BR, or the individual agent): SP = mean over runs of J(a, a); XP = mean over
 all ordered pairs of *different runs of the same scheme* of J(a^1, b^2); averaging over ordered
@@ -24,13 +31,15 @@ Usage::
 
     python launch/matrix_game.py
     python launch/matrix_game.py --set "payoff=[[1,0],[0,1]]" --set num_runs=10 --out /tmp/m
+    python launch/matrix_game.py --set gradients=exact --set alpha=4 --set init_sigma=0.1
 
 Writes ``OUT/results.json``::
 
     {"optimal": max payoff, "chance": mean payoff,
      "trajedi_br"|"pool_br"|"individual": {"sp": final SP, "xp": final XP, "sp_curve": [...],
         "xp_curve": [...], "sp_sem"/"xp_sem": ..., "final_joint_actions": {"r1c1": count, ...},
-        ...},
+        "robust_fraction": share of runs whose output agent's greedy cell is robust, ...},
+     "robust_cells": ["r1c1", "r2c1"] (`robust_cells`),
      "iterations": [...the curves' x axis...], "config": {...}, "wall_s": float}
 
 and ``OUT/matrix_game.png`` (payoff matrix, SP and XP curves).
@@ -53,6 +62,7 @@ from agents.guard import GuardState, RewardGuard, TrajediGuardConfig  # noqa: E4
 from agents.tabular import (  # noqa: E402
     TableSpec,
     compose_seats,
+    expected_return,
     init_logits,
     policy_log_probs,
     population_trajedi_loss,
@@ -64,6 +74,7 @@ from agents.tabular import (  # noqa: E402
 from envs.toys import check_payoff, matrix_game  # noqa: E402
 from launch import toy_common  # noqa: E402
 from pbt.base.config import ConfigError, check  # noqa: E402
+from pbt.base.trajedi import jsd_gamma_exact, jsd_gamma_tangent_exact  # noqa: E402
 
 SCHEMES = ("trajedi_br", "pool_br", "individual")
 
@@ -96,7 +107,14 @@ class MatrixGameConfig(toy_common.TabularPGConfig):
     as in the paper ('the same regardless of gamma' there, where the joint action is one step)."""
     estimator: Literal["tangent", "exact"] = "tangent"
     """TrajeDi gradient estimator: 'tangent' (eq. 6, the paper's) or 'exact'
-    (docs/design.md §6)."""
+    (docs/design.md §6). With gradients 'exact': the term whose gradient is ascended,
+    JSD~_gamma (the tangent bound, what eq. 6 estimates) or JSD_gamma itself."""
+    gradients: Literal["sampled", "exact"] = "sampled"
+    """'sampled': REINFORCE on batch_size sampled games per policy and pairing (the default).
+    'exact': the expected gradient, by enumeration of every joint action: ascend
+    sum_i [J(pi_i) + J_XP(BR, pi_i)] + J(BR) + alpha * JSD_gamma (eq. 7) with autograd of the
+    exact expected returns and of the exact JSD (`exact_objective`); no sampling, so each run
+    is deterministic given its initial logits (batch_size and baseline are unused)."""
     eval_every: int = 10
     """Iterations between exact SP/XP evaluations (the learning curves' resolution)."""
     guard: TrajediGuardConfig = field(default_factory=TrajediGuardConfig)
@@ -115,6 +133,9 @@ class MatrixGameConfig(toy_common.TabularPGConfig):
               f"must be >= 2 (XP pairs different runs), got {self.num_runs}")
         toy_common.check_population(self.population_size, self.alpha, self.gamma)
         check(self.eval_every >= 1, "eval_every", f"must be >= 1, got {self.eval_every}")
+        check(self.gradients == "sampled" or self.guard.mode == "off", "guard.mode",
+              f"{self.guard.mode!r} needs gradients 'sampled' (the guard observes sampled SP "
+              "returns); use guard.mode: off with gradients 'exact'")
 
 
 def sp_xp(p_row: torch.Tensor, q_col: torch.Tensor, M: torch.Tensor) -> tuple[float, float, float, float]:
@@ -175,6 +196,47 @@ def scheme_loss(logits: torch.Tensor, n: int, alpha: float, spec: TableSpec,
                                         cfg.estimator, member_weight=torch.as_tensor(gs.weight))
         loss = loss + td
     return loss, gs
+
+
+def exact_objective(logits: torch.Tensor, n: int, alpha: float, spec: TableSpec,
+                    cfg: MatrixGameConfig) -> torch.Tensor:
+    """Eq. 7's value, summed over the R runs of one scheme, by enumeration (differentiable).
+
+    sum_r [ sum_i (J(pi_i) + J_XP(BR, pi_i)) + J(BR) + alpha * JSD_gamma(pi_1..pi_n) ], with
+    J_XP of eq. 1 (both seat orders, 1/2 each) and JSD_gamma exact (`jsd_gamma_exact`), or its
+    tangent bound JSD~ with ``cfg.estimator`` 'tangent' (what eq. 6 estimates). Its gradient is
+    the expectation of `scheme_loss`'s sampled gradient, negated. With n = 0 (one individual
+    agent per run, P = 1): sum_r J(pi_r).
+
+    Args:
+        logits: [R, P, I, A] as in `scheme_loss`.
+    """
+    lp = policy_log_probs(logits, spec.legal)  # [R, P, I, A]
+    step = step_log_probs(lp, spec)  # [R, P, K, T]
+    obj = expected_return(trajectory_log_probs(step, spec), spec.reward).sum()  # SP of all
+    if n > 0:
+        mem, br = lp[:, :n], lp[:, n:]  # [R, n, I, A], [R, 1, I, A]
+        xp = torch.stack([compose_seats(mem, br.expand_as(mem), spec),
+                          compose_seats(br.expand_as(mem), mem, spec)], 1)  # [R, 2, n, I, A]
+        log_xp = trajectory_log_probs(step_log_probs(xp, spec), spec)  # [R, 2, n, K]
+        obj = obj + 0.5 * expected_return(log_xp, spec.reward).sum()
+    if alpha > 0:
+        R, K, T = step.shape[0], spec.num_trajectories, spec.mask.shape[1]
+        # JSD is a sum over trajectories of terms that use only the n members' rows there, so
+        # the R populations stack along the trajectory axis: one call gives sum_r JSD_r.
+        logp = step[:, :n].permute(1, 0, 2, 3).reshape(n, R * K, T)  # [n, R*K, T]
+        jsd = jsd_gamma_exact if cfg.estimator == "exact" else jsd_gamma_tangent_exact
+        obj = obj + alpha * jsd(logp, spec.mask.repeat(R, 1), cfg.gamma, spec.log_env.repeat(R))
+    return obj
+
+
+def _update_loss(logits: torch.Tensor, n: int, alpha: float, spec: TableSpec,
+                 cfg: MatrixGameConfig, gen: torch.Generator, guard: RewardGuard | None
+                 ) -> tuple[torch.Tensor, GuardState | None]:
+    """One scheme's loss for this update: minus the exact objective, or the sampled one."""
+    if cfg.gradients == "exact":
+        return -exact_objective(logits, n, alpha, spec, cfg), None
+    return scheme_loss(logits, n, alpha, spec, cfg, gen, guard)
 
 
 def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
@@ -241,15 +303,17 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
             break
         loss = 0
         for s in SCHEMES:
-            part, state = scheme_loss(logits[s], n if sizes[s] > 1 else 0, alpha[s], spec, cfg,
-                                      gen, guard if s == "trajedi_br" else None)
+            part, state = _update_loss(logits[s], n if sizes[s] > 1 else 0, alpha[s], spec, cfg,
+                                       gen, guard if s == "trajedi_br" else None)
             loss = loss + part
             gs = state if state is not None else gs
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    results: dict[str, Any] = {"optimal": float(M.max()), "chance": float(M.mean())}
+    robust = robust_cells(M.numpy())
+    results: dict[str, Any] = {"optimal": float(M.max()), "chance": float(M.mean()),
+                               "robust_cells": sorted(robust)}
     with torch.no_grad():
         for s in SCHEMES:
             lp = policy_log_probs(logits[s], spec.legal)
@@ -263,6 +327,7 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
                 "sp": c["sp"][-1], "xp": c["xp"][-1], "sp_sem": c["sp_sem"][-1],
                 "xp_sem": c["xp_sem"][-1], "sp_curve": c["sp"], "xp_curve": c["xp"],
                 "final_joint_actions": dict(sorted(cells.items())),
+                "robust_fraction": sum(v for k_, v in cells.items() if k_ in robust) / R,
                 "final_row_probs": [[round(float(x), 4) for x in r_] for r_ in p],
                 "final_col_probs": [[round(float(x), 4) for x in r_] for r_ in q],
             }
@@ -289,6 +354,15 @@ def run(cfg: MatrixGameConfig, out: Path) -> dict[str, Any]:
     print(f"optimal={results['optimal']:.3f} chance={results['chance']:.3f}")
     print(f"[{clock():6.1f}s] wrote {path}", flush=True)
     return results
+
+
+def robust_cells(M: np.ndarray) -> set[str]:
+    """The SP-optimal cells that share their row or column with another optimal cell: an
+    agent playing one is a common BR to two optimal conventions (r1c1 and r2c1 of the default
+    matrix, whose c1 answers both r1 and r2; docs in configs/matrix_game.yaml)."""
+    opt = np.isclose(M, M.max())  # [m, k]
+    return {f"r{r + 1}c{c + 1}" for r, c in zip(*np.nonzero(opt), strict=True)
+            if opt[r].sum() >= 2 or opt[:, c].sum() >= 2}
 
 
 def _guard_summary(gs: GuardState | None) -> dict[str, float]:

@@ -92,10 +92,15 @@ class ScoreStats:
     unordered pair {a, b}, not each seat order: (a, b) and (b, a) are the same two
     agents, and counting them as two units would, with two agents, make the SE
     measure nothing but seat-order asymmetry. The K(K-1)/2 pairs still share
-    agents (each agent is in K-1 of them), so the SE understates the
-    between-agent uncertainty; with two agents it is NaN (one pair). The paper
-    does not say which units its XP SE uses; with seat orders as units ours
-    would be smaller by about sqrt(2).
+    agents (each agent is in K-1 of them), so treating them as independent
+    understates the between-agent uncertainty. For XP, ``se`` is therefore the
+    delete-one-cluster jackknife of the mean (`cluster_jackknife`): a cluster is a
+    training run (one seed), and deleting it drops every pair that involves one of
+    its agents. That over-pair SE is kept as ``se_pairs``, for comparison (for SP,
+    whose units are agents of their own, ``se_pairs`` is NaN). With two clusters
+    the jackknife is NaN (deleting one leaves no pair), as is ``se_pairs`` with
+    one pair. The paper does not say which units its XP SE uses; with seat orders
+    as units the pair SE would be smaller by about sqrt(2).
 
     ``se_games``: standard error over all games pooled, ``std(all scores,
     ddof=1) / sqrt(n_games)``: the uncertainty from the finite number of
@@ -113,15 +118,90 @@ class ScoreStats:
     perfect_rate: float
     n_units: int
     n_games: int
+    se_pairs: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         return {k: _json_float(v) for k, v in asdict(self).items()}
 
 
-def score_stats(results: Mapping[Pair, PairGames], units: Sequence[Sequence[Pair]]
-                ) -> ScoreStats | None:
+@dataclass(frozen=True)
+class Jackknife:
+    """A delete-one-cluster jackknife of a mean over units (`cluster_jackknife`)."""
+
+    estimate: float
+    """The mean over every unit."""
+    se: float
+    """sqrt((C - 1)/C * sum_c (theta_-c - mean_c theta_-c)^2) over the C clusters; NaN when
+    C < 2 or deleting some cluster leaves no unit."""
+    leave_out: dict[Any, float]
+    """theta_-c: the mean over the units that involve no agent of cluster c, per cluster."""
+
+
+def cluster_jackknife(values: Sequence[float] | np.ndarray, unit_clusters: Sequence[Sequence[Any]]
+                      ) -> Jackknife:
+    """Delete-one-cluster jackknife of the mean of `values` [U].
+
+    `unit_clusters[u]`: the clusters unit u depends on (for an XP pair, the runs of its two
+    agents). Deleting cluster c removes every unit that depends on c, so units that share an
+    agent are never treated as independent; with one agent per cluster and K agents, it is the
+    jackknife over agents of the mean over pairs.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 1 or len(unit_clusters) != len(v):
+        raise ValueError(f"cluster_jackknife: values must be [U] with one cluster list per unit, "
+                         f"got {v.shape} and {len(unit_clusters)}")
+    members = [set(c) for c in unit_clusters]
+    clusters = sorted({c for m in members for c in m}, key=str)
+    leave_out: dict[Any, float] = {}
+    for c in clusters:
+        keep = np.array([c not in m for m in members], dtype=bool)
+        leave_out[c] = float(v[keep].mean()) if keep.any() else float("nan")
+    theta = np.array(list(leave_out.values()))
+    C = len(clusters)
+    se = (float(math.sqrt((C - 1) / C * ((theta - theta.mean()) ** 2).sum()))
+          if C >= 2 and np.isfinite(theta).all() else float("nan"))
+    return Jackknife(float(v.mean()) if len(v) else float("nan"), se, leave_out)
+
+
+def jackknife_difference(a: Jackknife, b: Jackknife) -> tuple[float, float]:
+    """(a - b, its jackknife SE), deleting each cluster (seed) from both methods at once.
+
+    The clusters must be the same labels in both (seed s of method a is paired with seed s of
+    method b): the pairing keeps whatever the two share per seed (the evaluation decks, for
+    one) in the SE; for independent methods it estimates sqrt(se_a^2 + se_b^2).
+    """
+    if set(a.leave_out) != set(b.leave_out):
+        raise ValueError(f"jackknife_difference: the methods' clusters differ: "
+                         f"{sorted(a.leave_out, key=str)} vs {sorted(b.leave_out, key=str)}")
+    keys = sorted(a.leave_out, key=str)
+    d = np.array([a.leave_out[k] - b.leave_out[k] for k in keys])
+    C = len(keys)
+    se = (float(math.sqrt((C - 1) / C * ((d - d.mean()) ** 2).sum()))
+          if C >= 2 and np.isfinite(d).all() else float("nan"))
+    return a.estimate - b.estimate, se
+
+
+def xp_jackknife(matrix: np.ndarray, clusters: Sequence[Any]) -> Jackknife:
+    """The XP jackknife from an `xp_matrix` [K, K] (equal games per seat order): units are the
+    unordered pairs {i, j} of different agents with mean (m[i, j] + m[j, i]) / 2, and agent i
+    belongs to cluster `clusters[i]` (its run or seed)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    K = m.shape[0]
+    if m.shape != (K, K) or len(clusters) != K:
+        raise ValueError(f"xp_jackknife: matrix must be [K, K] with K = len(clusters) = "
+                         f"{len(clusters)}, got {m.shape}")
+    pairs = [(i, j) for i in range(K) for j in range(i + 1, K)]
+    return cluster_jackknife([(m[i, j] + m[j, i]) / 2 for i, j in pairs],
+                             [(clusters[i], clusters[j]) for i, j in pairs])
+
+
+def score_stats(results: Mapping[Pair, PairGames], units: Sequence[Sequence[Pair]],
+                unit_clusters: Sequence[Sequence[Any]] | None = None) -> ScoreStats | None:
     """`ScoreStats` over `units`, each a list of pairings whose games pool into one unit
-    (an agent's SP pairing, or both seat orders of two agents); None when there are none."""
+    (an agent's SP pairing, or both seat orders of two agents); None when there are none.
+
+    `unit_clusters` (XP): the clusters each unit depends on; then ``se`` is the jackknife
+    over clusters (`cluster_jackknife`) and ``se_pairs`` the SE over units."""
     if not units:
         return None
     pairs = [p for unit in units for p in unit]
@@ -134,12 +214,16 @@ def score_stats(results: Mapping[Pair, PairGames], units: Sequence[Sequence[Pair
     pooled = np.concatenate(scores)                                             # [sum of games]
     n = len(units)
     se = float(means.std(ddof=1) / math.sqrt(n)) if n > 1 else float("nan")
+    se_pairs = float("nan")
+    if unit_clusters is not None:
+        se_pairs, se = se, cluster_jackknife(means, unit_clusters).se
     se_games = float(pooled.std(ddof=1) / math.sqrt(len(pooled))) if len(pooled) > 1 else float("nan")
     bombed = [b for p in pairs if (b := results[p].bombed) is not None]
     bomb = float(np.concatenate(bombed).mean()) if len(bombed) == len(pairs) else float("nan")
     perfect = float(np.concatenate([np.asarray(results[p].scores) == results[p].max_score
                                     for p in pairs]).mean())
-    return ScoreStats(float(pooled.mean()), se, se_games, bomb, perfect, n, int(len(pooled)))
+    return ScoreStats(float(pooled.mean()), se, se_games, bomb, perfect, n, int(len(pooled)),
+                      se_pairs)
 
 
 def sp_pairs(agents: Sequence[int]) -> list[Pair]:
@@ -157,20 +241,28 @@ def xp_units(agents: Sequence[int]) -> list[list[Pair]]:
     return [[(a, b), (b, a)] for i, a in enumerate(agents) for b in agents[i + 1:]]
 
 
-def method_summary(results: Mapping[Pair, PairGames], agents: Sequence[int]
-                   ) -> dict[str, ScoreStats | None]:
+def method_summary(results: Mapping[Pair, PairGames], agents: Sequence[int],
+                   clusters: Sequence[Any] | None = None) -> dict[str, ScoreStats | None]:
     """{"sp": stats over agents' SP games, "xp": stats over unordered pairs of different
     agents, both seat orders each}.
 
+    `clusters[i]`: the training run (seed) of ``agents[i]``; default: every agent its own.
+    XP's ``se`` is the jackknife over these clusters, ``se_pairs`` the SE over pairs.
     XP is None with a single agent (zero-shot coordination needs two
     independently trained agents of the method).
     """
     agents = list(agents)
+    cl = list(agents) if clusters is None else list(clusters)
+    if len(cl) != len(agents):
+        raise ValueError(f"method_summary: {len(cl)} clusters for {len(agents)} agents")
+    of = dict(zip(agents, cl, strict=True))
+    units = xp_units(agents)
     return {"sp": score_stats(results, [[p] for p in sp_pairs(agents)]),
-            "xp": score_stats(results, xp_units(agents))}
+            "xp": score_stats(results, units, [(of[u[0][0]], of[u[0][1]]) for u in units])}
 
 
-_STAT_FIELDS = ("mean", "se", "se_games", "bomb_rate", "perfect_rate", "n_units", "n_games")
+_STAT_FIELDS = ("mean", "se", "se_pairs", "se_games", "bomb_rate", "perfect_rate", "n_units",
+                "n_games")
 
 
 def table_rows(summaries: Mapping[str, Mapping[str, ScoreStats | None]]) -> list[dict[str, Any]]:

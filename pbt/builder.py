@@ -19,6 +19,7 @@ from envs.factory import make_vec_env
 from pbt.base.core import Batch, Episode, EpisodeBatch, EpisodeKind
 from pbt.pool_config import PoolConfig
 from pbt.rollout import RolloutWorker
+from pbt.schedule import batch_plan
 from replay.prioritized import PrioritizedEpisodeReplay
 
 
@@ -74,8 +75,9 @@ class PolicyBuffers:
         self.sp = PrioritizedEpisodeReplay(cfg.replay, derive_seed(seed, "sp"), kind="sp", owner=policy_id)
         self.xp = (PrioritizedEpisodeReplay(cfg.replay, derive_seed(seed, "xp"), kind="xp", owner=policy_id)
                    if trains_on_xp else None)
-        self.sp_batch = cfg.learner.batch_size
-        self.xp_batch = cfg.xp_batch_size
+        plan = batch_plan(cfg.population, policy_id, cfg.learner.batch_size, cfg.xp_batch_size)
+        self.sp_batch = plan.sp
+        self.xp_batch = plan.xp
         self.episodes_by_worker: dict[int, int] = {}
         self.xp_partners: dict[int, int] = {}
 
@@ -149,8 +151,10 @@ class PolicyBuffers:
 def make_learner(cfg: PoolConfig, policy_id: int, dims: EnvDims) -> R2D2Learner:
     """The learner of `policy_id` (the BR's learner ignores the TrajeDi term by itself)."""
     seed = derive_seed(cfg.seed, "learner", cfg.learner.seed)
+    plan = batch_plan(cfg.population, policy_id, cfg.learner.batch_size, cfg.xp_batch_size)
     return R2D2Learner(policy_id, cfg.population.n_members, dims.obs_dim, dims.num_actions,
-                       dims.hand_size, cfg.network, dataclasses.replace(cfg.learner, seed=seed))
+                       dims.hand_size, cfg.network, dataclasses.replace(cfg.learner, seed=seed),
+                       batch_weights=(plan.sp_weight, plan.xp_weight))
 
 
 def make_buffers(cfg: PoolConfig, policy_id: int) -> PolicyBuffers:

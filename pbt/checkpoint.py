@@ -24,8 +24,10 @@ new checkpoint of the same tag supersedes, are renamed to ``.trash-*`` and
 deleted only after the new one is published, so every ``ckpt-*`` directory is
 always complete and one always exists once the first commit is done. Only
 checkpoints older than the new one, which is first read back (manifest, every
-file with its size), are deleted, and never a damaged one (one that is
-reported instead: a resume must not lose it silently).
+file with its size), are deleted, only those of the same run (the manifest's
+``run`` id: another run's checkpoints in the same root are never touched), and
+never a damaged one (one that is reported instead: a resume must not lose it
+silently).
 `latest_checkpoint` returns the complete checkpoint with the highest sequence
 number (what ``LATEST`` names, unless a kill came between the two renames).
 `resume_checkpoint` is what a resume takes: the newest checkpoint, refused (naming
@@ -247,6 +249,9 @@ def read_manifest(ckpt: Path) -> dict[str, Any]:
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise CheckpointError(f"checkpoint {ckpt}: {MANIFEST} is not valid JSON ({err}); "
                               "the file is corrupted or truncated") from None
+    except RecursionError:  # thousands of nested brackets: no manifest nests that deep
+        raise CheckpointError(f"checkpoint {ckpt}: {MANIFEST} is nested too deeply to be a "
+                              "manifest; the file is corrupted or was tampered with") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         found = (f"its 'format' is {manifest.get('format')!r}" if isinstance(manifest, dict)
                  else f"it holds a JSON {type(manifest).__name__}, not an object")
@@ -284,6 +289,15 @@ def _confined(ckpt: Path, rel: str) -> bool:
     """Whether ``ckpt/rel``, symlinks resolved, stays inside `ckpt`."""
     base = os.path.realpath(ckpt)
     return Path(os.path.realpath(ckpt / rel)).is_relative_to(base)
+
+
+def run_of(ckpt: Path) -> str | None:
+    """The run id a checkpoint's manifest records (None: unreadable, or written without one)."""
+    try:
+        run = read_manifest(ckpt).get("run")
+    except (CheckpointError, OSError):
+        return None
+    return run if isinstance(run, str) else None
 
 
 def _seq_or_none(ckpt: Path) -> int | None:
@@ -511,6 +525,7 @@ class StagedCheckpoint:
                 "format": FORMAT,
                 "format_version": FORMAT_VERSION,
                 "tag": self.tag,
+                "run": self.writer.run_id,
                 "seq": max(seqs, default=0) + 1,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 "created_unix": time.time(),
@@ -577,11 +592,15 @@ class CheckpointWriter:
     and half-deleted old checkpoints (hidden ``.staging-*`` / ``.trash-*``).
     """
 
-    def __init__(self, root: str | Path, keep: int = 2, log: Callable[[str], None] | None = None):
+    def __init__(self, root: str | Path, keep: int = 2, log: Callable[[str], None] | None = None,
+                 run_id: str | None = None):
         if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
             raise ValueError(f"keep: expected an int >= 1 (number of checkpoints kept), got {keep!r}")
         self.root = Path(root)
         self.keep = keep
+        # which run the checkpoints belong to (kept in every manifest as "run"): pruning
+        # deletes only checkpoints of this run, never another run's that share the root
+        self.run_id = run_id
         self.log: Callable[[str], None] = log or _to_stderr
         self._warned: set[str] = set()  # damaged checkpoints already reported
         self.root.mkdir(parents=True, exist_ok=True)
@@ -655,7 +674,8 @@ class CheckpointWriter:
                      "checkpoint was deleted")
             return
         new_seq = read_manifest(new)["seq"]
-        older = [p for s, p in _complete_checkpoints(self.root) if s < new_seq and p != new]
+        older = [p for s, p in _complete_checkpoints(self.root)
+                 if s < new_seq and p != new and run_of(p) == self.run_id]
         doomed = [p for p in older if p in superseded]  # older ones of the same tag
         older = [p for p in older if p not in doomed]
         doomed += older[:max(len(older) - (self.keep - 1), 0)]

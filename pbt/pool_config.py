@@ -14,6 +14,7 @@ from agents.learner import LearnerConfig
 from agents.r2d2 import ExplorationConfig, NetworkConfig
 from envs.factory import EnvConfig, game_config
 from envs.hanabi import HanabiConfig
+from envs.matrix_env import MatrixEnvConfig
 from envs.signal_game import SignalGameConfig
 from pbt.base.config import ConfigError, check, to_dict
 from pbt.evaluation import MAX_SEED as MAX_EVAL_SEED
@@ -151,14 +152,17 @@ class PoolConfig:
     runtime: Literal["serial", "ray"] = "ray"
     """'ray': actors on a local or remote Ray cluster. 'serial': the same objects in one process
     (debugging, tests)."""
-    game: Literal["hanabi", "signal"] = "hanabi"
-    """The game trained on: 'hanabi' (the `env` section) or 'signal', the small signalling
-    game of envs/signal_game.py (the `signal` section; docs/signal_game.md). The other
-    game's section is unused."""
+    game: Literal["hanabi", "signal", "matrix"] = "hanabi"
+    """The game trained on: 'hanabi' (the `env` section), 'signal', the small signalling
+    game of envs/signal_game.py (the `signal` section; docs/signal_game.md), or 'matrix', the
+    one-shot matrix game of envs/matrix_env.py (the `matrix` section; docs/matrix_env.md).
+    The other games' sections are unused."""
     env: HanabiConfig = field(default_factory=HanabiConfig)
     """The Hanabi variant and its Other-Play / hidden-last-action options (game: hanabi)."""
     signal: SignalGameConfig = field(default_factory=SignalGameConfig)
     """The signalling game's size, payoffs and Other-Play (game: signal)."""
+    matrix: MatrixEnvConfig = field(default_factory=MatrixEnvConfig)
+    """The matrix game's payoffs (game: matrix)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """Recurrent Q-network shared by every policy (members and BR)."""
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
@@ -167,7 +171,8 @@ class PoolConfig:
     """R2D2 learner, including the TrajeDi term (trajedi.alpha = 0 turns diversity off)."""
     xp_batch_size: int = 32
     """XP episodes per update of a learner that trains on XP (members and BR; the SP part is
-    learner.batch_size)."""
+    learner.batch_size). Under population.br_weighting 'eq7' the BR splits the sum of the two
+    n:1 instead (pbt.schedule.batch_plan)."""
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     """Each policy's SP and XP buffers (two instances of this)."""
     population: PopulationConfig = field(default_factory=PopulationConfig)
@@ -188,11 +193,14 @@ class PoolConfig:
     """Ray placement."""
 
     def __post_init__(self) -> None:
+        _check_sane_bounds(self)  # first: the checks below build per-policy lists
         check(self.xp_batch_size >= 1, "xp_batch_size", "must be >= 1")
         if self.learner.trajedi.alpha > 0:
             check(self.population.n_members >= 2, "population.n_members",
                   f"TrajeDi (learner.trajedi.alpha = {self.learner.trajedi.alpha}) needs a population "
                   f"of at least 2 members, got {self.population.n_members}")
+        # the configured sizes; an eq7 BR's larger XP batch extends its own warm-up instead
+        # (pbt.schedule.Coordinator.may_update)
         need = max(self.learner.batch_size, self.xp_batch_size if self.population.train_br else 0)
         check(self.flow.warmup_episodes >= need, "flow.warmup_episodes",
               f"must be >= the batch sizes ({need}): a buffer cannot be sampled below its batch size")
@@ -210,11 +218,41 @@ class PoolConfig:
         return game_config(self)
 
 
+MAX_MEMBERS = 1024
+"""Most population members a run may have (each is a learner process with its own replay)."""
+MAX_N_STEP = 128
+"""Longest n-step return: beyond the longest game of any variant here (full Hanabi: 92 moves)."""
+MAX_TORCH_THREADS = 1024
+"""Most intra-op threads of one process (torch crashes at ~10^5)."""
+MAX_GUESS_REWARD = 10**6
+"""Largest signalling-game reward (returns stay exact in float32 well beyond it)."""
+MAX_SEED = 2**63 - 1
+"""Largest base seed (seeds are hashed into 64-bit generator seeds)."""
+
+
+def _check_sane_bounds(cfg: PoolConfig) -> None:
+    """Numbers no run comes near, which would otherwise crash late or loop for minutes."""
+    check(0 <= cfg.seed <= MAX_SEED, "seed", f"must be in [0, {MAX_SEED}], got {cfg.seed}")
+    check(cfg.population.n_members <= MAX_MEMBERS, "population.n_members",
+          f"must be <= {MAX_MEMBERS}, got {cfg.population.n_members}")
+    check(cfg.learner.n_step <= MAX_N_STEP, "learner.n_step",
+          f"must be <= {MAX_N_STEP} (longer than any game), got {cfg.learner.n_step}")
+    check(cfg.ray.learner_torch_threads <= MAX_TORCH_THREADS, "ray.learner_torch_threads",
+          f"must be <= {MAX_TORCH_THREADS}, got {cfg.ray.learner_torch_threads}")
+    check(cfg.signal.guess_reward <= MAX_GUESS_REWARD, "signal.guess_reward",
+          f"must be <= {MAX_GUESS_REWARD}, got {cfg.signal.guess_reward}")
+
+
 def config_defaults() -> dict:
     """The default config as plain data: what a key missing from an older checkpoint's
     stored config means (`pbt.checkpoint.open_checkpoint`'s ``defaults``). Field by field:
-    the defaults taken together need not pass PoolConfig's cross-field checks."""
-    return {f.name: to_dict(_field_default(f)) for f in fields(PoolConfig)}
+    the defaults taken together need not pass PoolConfig's cross-field checks.
+
+    One exception: population.br_weighting defaults to 'eq7' for new configs, but a checkpoint
+    written before the key existed was trained with 'equal', so that is what its absence means."""
+    out = {f.name: to_dict(_field_default(f)) for f in fields(PoolConfig)}
+    out["population"]["br_weighting"] = "equal"
+    return out
 
 
 def _field_default(f: Field) -> Any:
@@ -226,5 +264,7 @@ def _field_default(f: Field) -> Any:
 
 
 # Keys that may change between a checkpoint and its resume: they affect how long and how
-# verbosely the run goes on, or where it runs, not what it learns.
-RESUME_MAY_CHANGE = ("name", "runtime", "budget", "logging", "checkpoint", "ray", "eval", "rollout")
+# verbosely the run goes on, or where it runs, not what it learns. env.backend picks one of two
+# bit-identical implementations of the same game (tests/test_hanabi_env.py).
+RESUME_MAY_CHANGE = ("name", "runtime", "budget", "logging", "checkpoint", "ray", "eval", "rollout",
+                     "env.backend")

@@ -10,7 +10,9 @@ the config is loaded and before anything is built:
 - `check_devices`: ``learner.device`` and ``rollout.device`` exist where the learners and
   the rollout workers will run;
 - `check_memory`: `estimate_memory`'s footprint fits in `available_memory`;
-- `check_writable_dir`: a directory can be created and written (leaves nothing behind).
+- `check_writable_dir`: a directory can be created and written (leaves nothing behind);
+- `check_run_dir`: every path a run writes in its directory is usable, and a fresh run
+  never goes into a directory that holds a run.
 
 They are separate from the config dataclasses' ``__post_init__`` on purpose: a config
 made for a GPU cluster node must still load and validate on a laptop (tests do that);
@@ -54,14 +56,18 @@ import math
 import os
 import socket
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from envs.hanabi import _rank_counts
+from pbt.base import layout
 from pbt.base.config import ConfigError
 from pbt.base.core import STEP_SPECS
+from pbt.checkpoint import CheckpointError, CheckpointReader, RunDirInUse, run_dir_holder
 from pbt.pool_config import PoolConfig
 
 
@@ -74,6 +80,26 @@ class InputError(ValueError):
 # Writable directories.
 
 
+NAME_MAX = 255
+"""Longest file name (bytes) of the file systems a run writes to (ext4, xfs, NFS, tmpfs)."""
+
+
+def cli_path(text: str | None, flag: str) -> Path | None:
+    """A path given on the command line, refused in one line when no file system takes it: empty
+    (``--logdir ''`` would mean the current directory), or with a part longer than NAME_MAX
+    bytes (every later look at it raises "File name too long")."""
+    if text is None:
+        return None
+    if not text.strip():
+        raise InputError(f"{flag}: the path is empty; name a directory")
+    for part in Path(text).parts:
+        size = len(os.fsencode(part))
+        if size > NAME_MAX:
+            raise InputError(f"{flag} {text[:60]}...: a part of the path is {size} bytes long, "
+                             f"more than the {NAME_MAX} a file name may have")
+    return Path(text)
+
+
 def check_writable_dir(path: str | Path, flag: str) -> None:
     """Make sure `path` is, or can be made, a directory this process can write into.
 
@@ -82,7 +108,7 @@ def check_writable_dir(path: str | Path, flag: str) -> None:
     naming `flag` and `path`) when `path` is an existing non-directory, or when anything
     fails (permissions, a read-only filesystem, a file where a parent should be).
     """
-    path = Path(path)
+    path = cli_path(str(path), flag) or Path(path)  # a name too long: one line, not OSError
     if path.exists() and not path.is_dir():
         raise InputError(f"{flag} {path}: exists and is not a directory")
     missing = []
@@ -106,6 +132,90 @@ def check_writable_dir(path: str | Path, flag: str) -> None:
                 d.rmdir()
             except OSError:
                 pass
+
+
+def _probe_dir(path: Path, what: str) -> None:
+    """`path` is an existing directory this process can create a file in (nothing is left)."""
+    if not path.is_dir():
+        raise InputError(f"{what} {path}: exists and is not a directory; move it away")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".write-probe-", dir=path)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as err:
+        raise InputError(f"{what} {path}: cannot write there: {err.strerror or err}") from None
+
+
+def _holds_run(run: layout.RunLayout) -> list[str]:
+    """What in `run` shows that a run wrote there: config.yaml, checkpoints, TensorBoard
+    events (empty directories and a stale lock file are not a run)."""
+    found = []
+    if run.config.exists():
+        found.append(layout.CONFIG_FILE)
+    if run.checkpoints.is_dir():
+        ckpts = [c for c in run.checkpoints.iterdir() if c.name.startswith("ckpt-")]
+        if ckpts:
+            found.append(f"{len(ckpts)} checkpoint(s) in {layout.CHECKPOINTS_DIR}/")
+        elif any(run.checkpoints.iterdir()):
+            found.append(f"files in {layout.CHECKPOINTS_DIR}/")
+    if run.tb.is_dir() and any(run.tb.iterdir()):
+        found.append(f"TensorBoard events in {layout.TB_DIR}/")
+    return found
+
+
+def check_run_dir(logdir: str | Path, flag: str = "--logdir", resume: Path | None = None,
+                  resume_run_dir: Path | None = None) -> None:
+    """Every path a run will write in `logdir` is usable, before anything is built.
+
+    `logdir` can be created and written; ``config.yaml`` and ``.lock`` are files (or
+    absent) that can be written; ``tb/`` and ``checkpoints/`` are writable directories (or
+    absent), ``checkpoints/LATEST`` is not a directory. A fresh run (`resume` None) never
+    goes into a directory that holds a run: its checkpoints would be pruned as superseded,
+    its config.yaml overwritten and two runs' events mixed in tb/; neither does a resume
+    that continues in a directory (`resume_run_dir` is the resumed checkpoint's own run
+    directory) holding another run. InputError, one line naming `flag` and the path.
+    """
+    logdir = Path(logdir)
+    check_writable_dir(logdir, flag)
+    run = layout.RunLayout(logdir)
+    for path, what in ((run.config, "the run's config file"), (run.lock, "the run's lock file")):
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            raise InputError(f"{flag} {logdir}: {path} must be {what}, but it is "
+                             f"{'a symlink' if path.is_symlink() else 'a directory or special file'}"
+                             "; move it away")
+    if run.config.exists() and not os.access(run.config, os.W_OK):
+        raise InputError(f"{flag} {logdir}: {run.config} is not writable")
+    for path in (run.tb, run.checkpoints):
+        if path.exists() or path.is_symlink():
+            _probe_dir(path, f"{flag} {logdir}:")
+    latest = run.checkpoints / "LATEST"
+    if latest.is_dir():
+        raise InputError(f"{flag} {logdir}: {latest} is a directory, not the name of the newest "
+                         "checkpoint; move it away")
+    holder = run_dir_holder(logdir)
+    if holder is not None:
+        raise RunDirInUse(f"run directory {logdir} is in use by another run (pid {holder})")
+    if resume is not None and resume_run_dir is not None and _same_dir(logdir, resume_run_dir):
+        return  # a resume continues in its own run directory
+    found = _holds_run(run)
+    if not found:
+        return
+    held = ", ".join(found)
+    if resume is not None:
+        raise InputError(f"{flag} {logdir} already holds another run ({held}); continue "
+                         f"{resume} into a new --logdir")
+    if any("checkpoint(s)" in f for f in found):
+        raise InputError(f"{flag} {logdir} already holds a run ({held}): continue it with "
+                         f"--resume {logdir}, or choose another --logdir")
+    raise InputError(f"{flag} {logdir} already holds the start of a run that wrote no checkpoint "
+                     f"({held}): delete it, or choose another --logdir")
+
+
+def _same_dir(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
 
 
 # --------------------------------------------------------------------------
@@ -427,3 +537,115 @@ def check_run(cfg: PoolConfig, address: str | None = None) -> None:
     check_devices(cfg, address)
     check_memory(cfg, address)
     check_ray_address(cfg, address)
+
+
+# --------------------------------------------------------------------------
+# A checkpoint to resume, against the config and this machine.
+
+_META_COUNTS = ("env_steps", "episodes", "resumes", "worker_restarts")
+_META_SECONDS = ("elapsed_s", "cpu_s")
+_META_FLAGS = ("final", "replay_saved")
+
+
+def check_resume_meta(ckpt: Path, meta: dict) -> None:
+    """The counters a resume continues from are what the runner writes: counts are ints >= 0,
+    seconds finite and >= 0 (a NaN ``elapsed_s`` would turn ``budget.max_wall_s`` off: NaN
+    fails every comparison), flags bools. CheckpointError naming the field."""
+    def bad(key: str, want: str) -> CheckpointError:
+        return CheckpointError(f"checkpoint {ckpt}: manifest meta {key!r} is {meta[key]!r}, not "
+                               f"{want}; the manifest is corrupted or was tampered with")
+
+    for key in _META_COUNTS:
+        if key in meta and (type(meta[key]) is not int or meta[key] < 0):
+            raise bad(key, "an int >= 0")
+    for key in _META_SECONDS:
+        if key not in meta:
+            continue
+        v = meta[key]
+        if type(v) not in (int, float) or not math.isfinite(v) or v < 0:
+            raise bad(key, "a finite number of seconds >= 0")
+    for key in _META_FLAGS:
+        if key in meta and type(meta[key]) is not bool:
+            raise bad(key, "true or false")
+    updates = meta.get("updates", {})
+    if not (isinstance(updates, dict) and all(type(v) is int and v >= 0 for v in updates.values())):
+        raise bad("updates", "a mapping of policy ids to update counts >= 0")
+
+
+def _npz_members(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Shape and dtype of every array in an .npz, read from the .npy headers only (nothing is
+    allocated for the data). CheckpointError for a file that is not a readable npz."""
+    out: dict[str, tuple[tuple[int, ...], np.dtype]] = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                with zf.open(info) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                    else:
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+                out[info.filename.removesuffix(".npy")] = (tuple(shape), dtype)
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as err:
+        raise CheckpointError(f"{path}: not a readable replay state file ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else ''})") from None
+    return out
+
+
+def check_replay_file(path: Path, cfg: PoolConfig, available: int | None = None) -> None:
+    """A replay state file of this run is what the config says it can hold, before it is
+    loaded: every array's declared size together fits what `replay.capacity` full buffers of
+    the longest games store (a re-signed file declaring 30 GB would otherwise be allocated),
+    and fits the memory this machine has; the stored capacity equals ``replay.capacity``.
+    CheckpointError, one line naming the file."""
+    members = _npz_members(path)
+    declared = sum(math.prod(shape) * dtype.itemsize for shape, dtype in members.values())
+    part = next(p for p in estimate_memory(cfg) if p.key == "replay.capacity")
+    bound = 2 * part.bytes + 2**20  # what the buffers hold in memory bounds what they store
+    if declared > bound:
+        raise CheckpointError(f"{path}: its arrays declare {_gib(declared)}, more than "
+                              f"replay.capacity = {cfg.replay.capacity} full buffers can hold "
+                              f"(<= {_gib(bound)}); the file is corrupted or was tampered with")
+    avail = available_memory() if available is None else available
+    if avail is not None and declared > avail:
+        raise CheckpointError(f"{path}: its arrays declare {_gib(declared)}, but {_gib(avail)} of "
+                              "memory is available")
+    for buf in ("sp", "xp"):
+        key = f"{buf}/capacity"
+        if key not in members:
+            continue
+        if members[key][0] != () or members[key][1].kind not in "iu":
+            raise CheckpointError(f"{path}: {key} is not an integer scalar; the file is corrupted")
+        with np.load(path, allow_pickle=False) as npz:
+            capacity = int(npz[key])
+        if capacity != cfg.replay.capacity:
+            raise CheckpointError(f"{path}: {key} is {capacity}, but replay.capacity is "
+                                  f"{cfg.replay.capacity}")
+        n = members.get(f"{buf}/ep_length", ((0,), np.dtype(np.int64)))[0]
+        if len(n) != 1 or n[0] > capacity:
+            raise CheckpointError(f"{path}: {buf}/ep_length has shape {n}, more episodes than "
+                                  f"the capacity {capacity}; the file is corrupted")
+
+
+def check_resume_state(reader: CheckpointReader, cfg: PoolConfig, states: dict) -> None:
+    """Before anything is built: the checkpoint's meta counters are sane, its coordinator state
+    loads into this config's coordinator, and its replay files (when saved) fit the config
+    and this machine. CheckpointError naming the checkpoint and what is wrong."""
+    from pbt.schedule import Coordinator  # the implementation, needed only to resume
+
+    check_resume_meta(reader.path, reader.meta)
+    coord = Coordinator(cfg.population, cfg.flow, cfg.learner.batch_size, cfg.xp_batch_size)
+    try:
+        coord.load_state_dict(states[layout.COORDINATOR_STATE])
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise CheckpointError(f"checkpoint {reader.path}: {layout.COORDINATOR_STATE}.pt is not "
+                              f"this run's coordinator state ({type(err).__name__}: "
+                              f"{_first_line(err)}); the file is corrupted or was tampered with") from None
+    if reader.meta.get("replay_saved"):
+        for p in cfg.population.policy_ids:
+            check_replay_file(reader.file(layout.replay_file(p)), cfg)
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return (text.splitlines()[0][:160] if text else type(err).__name__)

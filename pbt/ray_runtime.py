@@ -99,7 +99,8 @@ class SnapshotStoreActor(SnapshotStore):
 @ray.remote(num_cpus=0)
 class LoggerActor:
     def __init__(self, logdir: str):
-        self.tb = TBLogger(logdir)
+        # nobody waits on this actor's calls: a failed write is one warning line, not an error
+        self.tb = TBLogger(logdir, on_error="warn")
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         self.tb.scalars(step, values)
@@ -322,8 +323,14 @@ class RayRunner(RunnerBase):
                     self.log(f"note: RAY_ADDRESS is set ({os.environ['RAY_ADDRESS']}, as inside `ray job "
                              "submit`) but ray.address is null: starting a local Ray; pass --address auto "
                              "to join that cluster")
-                with _loopback_only():
-                    ray.init(address="local", _node_ip_address="127.0.0.1", **kwargs)
+                try:
+                    with _loopback_only():
+                        ray.init(address="local", _node_ip_address="127.0.0.1", **kwargs)
+                except Exception as err:  # noqa: BLE001 - a start timeout, a port in use, ...
+                    self.abandon()  # nothing of this run is left behind: run it again as is
+                    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    raise PlacementError(f"local Ray did not start ({type(err).__name__}: "
+                                         f"{first[:200]})") from None
             self._started_ray = True
         self._check_fits()
         self._cfg_ref = ray.put(cfg)  # shared by the evaluation tasks
@@ -488,6 +495,8 @@ class RayRunner(RunnerBase):
             if trained.published is not None:
                 self.coord.record_publish(call.index, trained.published)
             self.metrics.on_update(call.index, trained.extras)
+            for event in trained.events:  # the repairing guard's restores
+                self.log(f"{policy_name(call.index, self.n)}: {event}")
         elif call.role == "eval":
             self.on_eval(*result)
 

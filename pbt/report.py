@@ -6,7 +6,8 @@
   checkpoints of one run, not byte-identical copies).
 - Playing (`play_methods`): per method, every agent's SP games and every ordered pair of
   different agents' XP games, through `pbt.evaluation.play_pairs`, in this process or one Ray
-  task per pairing.
+  task per pairing; with ``--partner``, every agent with an HLE agent (`play_partners`,
+  `pbt.partners`, in this process).
 - Writing (`method_report`, `write_outputs`): ``table.csv`` (columns of
   `pbt.analysis.table_rows`), ``results.json``, the XP matrix and conditional action matrices
   as PNGs; the layout is described in ``launch/evaluate.py``.
@@ -25,11 +26,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+import numpy as np
 import torch
 
 from agents.r2d2 import NetworkConfig, RecurrentQNet
 from envs.factory import GAMES, EnvConfig, game_config_from_dict, game_name, make_vec_env
 from pbt import analysis
+from pbt import partners as hle_partners
 from pbt.base import layout
 from pbt.base.config import ConfigError, from_dict, to_dict
 from pbt.base.core import br_id, policy_name
@@ -157,6 +160,18 @@ def load_run(path: str | Path, agents: str) -> tuple[Path, EnvConfig, list[Agent
         if shape != dims:
             raise EvaluateError(f"{ckpt}: {name}.pt network was built for {shape}, but the run's env "
                                 f"variant gives {dims}")
+        # the shapes net_meta declares, checked against the weights stored before anything is
+        # allocated (on the meta device): a crafted lstm_hidden of 200000 would be a 640 GB net
+        with torch.device("meta"):
+            shell = RecurrentQNet(dims["obs_dim"], dims["num_actions"], dims["hand_size"], net_cfg)
+        stored = state["net"] if isinstance(state["net"], Mapping) else {}
+        wrong = sorted(k for k, v in shell.state_dict().items()
+                       if not (isinstance(stored.get(k), torch.Tensor) and stored[k].shape == v.shape))
+        if wrong:
+            raise EvaluateError(f"{ckpt}: {name}.pt net_meta declares a network whose "
+                                f"{wrong[0]} is shaped {tuple(shell.state_dict()[wrong[0]].shape)}, "
+                                f"which its stored weights do not hold ({len(wrong)} tensor(s) "
+                                "differ)")
         net = RecurrentQNet(dims["obs_dim"], dims["num_actions"], dims["hand_size"], net_cfg)
         try:
             net.load_state_dict(state["net"])
@@ -288,6 +303,47 @@ def play_methods(methods: Sequence[Method], games: int, seed: int, batch: int, u
     return out
 
 
+def check_partners(methods: Sequence[Method], partners: Sequence[str]) -> None:
+    """EvaluateError (one line) unless every method's game variant is one the HLE partners
+    can play (`pbt.partners.check_variant`); called before any game."""
+    for p in partners:
+        if p not in hle_partners.PARTNERS:
+            raise EvaluateError(f"--partner: expected one of {', '.join(hle_partners.PARTNERS)}, got {p!r}")
+    if not partners:
+        return
+    for m in methods:
+        try:
+            hle_partners.check_variant(m.env)
+        except hle_partners.PartnerError as err:
+            raise EvaluateError(f"--partner {partners[0]}: method {m.name!r}: {one_line(err)}") from None
+
+
+def play_partners(methods: Sequence[Method], partners: Sequence[str], games: int, seed: int, batch: int,
+                  on_games: Callable[[int], None] | None = None, device: str = "cpu"
+                  ) -> tuple[dict[str, dict[str, dict[tuple[int, int], PairResult]]], dict[str, dict[str, PairResult]]]:
+    """Every agent of every method with each HLE partner, `games` games in each seat order
+    (`pbt.partners.play_with_partner`, in this process), and each partner with itself on the
+    same decks. Returns ({method: {partner: results}}, {method: {partner: self-play}})."""
+    out: dict[str, dict[str, dict[tuple[int, int], PairResult]]] = {}
+    ref: dict[str, dict[str, PairResult]] = {}
+    for m in methods:
+        weights = {i: a.weights for i, a in enumerate(m.agents)}
+        cfgs = {i: a.net_cfg for i, a in enumerate(m.agents)}
+        out[m.name], ref[m.name] = {}, {}
+        for p in partners:
+            last = [0]
+
+            def progress(done: int, total: int, last: list[int] = last) -> None:
+                if on_games is not None:
+                    on_games(done - last[0])
+                last[0] = done
+
+            out[m.name][p] = hle_partners.play_with_partner(m.env, cfgs, weights, p, games, seed, batch=batch,
+                                                            progress=progress, device=device)
+            ref[m.name][p] = hle_partners.play_partner_pair(m.env, (p, p), games, seed, batch=batch)
+    return out, ref
+
+
 # --------------------------------------------------------------------------
 # Outputs.
 
@@ -301,7 +357,7 @@ def method_report(m: Method, results: Mapping[tuple[int, int], PairResult], move
     """Write the method's figures under `out`; return its results.json entry."""
     k = len(m.agents)
     labels = [a.label for a in m.agents]
-    summary = analysis.method_summary(results, list(range(k)))
+    summary = analysis.method_summary(results, list(range(k)), [a.run for a in m.agents])
     matrix = analysis.xp_matrix(results, list(range(k)))
     max_score = next(iter(results.values())).max_score
     (out / f"xp_{_file_part(m.name)}.png").write_bytes(analysis.xp_heatmap_png(
@@ -338,12 +394,22 @@ def method_report(m: Method, results: Mapping[tuple[int, int], PairResult], move
 
 
 def write_outputs(methods: Sequence[Method], results: Mapping[str, Mapping[tuple[int, int], PairResult]],
-                  out: Path, args_json: dict[str, Any]) -> tuple[list[dict[str, Any]], Path]:
-    """Figures, table.csv and results.json under `out`; returns (table rows, results path)."""
+                  out: Path, args_json: dict[str, Any],
+                  partner_results: Mapping[str, Mapping[str, Mapping[tuple[int, int], PairResult]]] | None = None,
+                  partner_reference: Mapping[str, Mapping[str, PairResult]] | None = None,
+                  ) -> tuple[list[dict[str, Any]], Path]:
+    """Figures, table.csv and results.json under `out`; returns (table rows, results path).
+
+    `partner_results` / `partner_reference` (`play_partners`): each method's games with HLE
+    partners go into its results.json entry (``partners``), table.csv (``<partner>_*``
+    columns) and ``partners.png`` (beside SP and XP)."""
     out.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = {**args_json, "standard_errors": (
-        "se: std(unit means, ddof=1)/sqrt(units), units = agents (SP) or unordered pairs of different "
-        "agents, both seat orders pooled (XP); se_games: std(all games, ddof=1)/sqrt(games)"), "methods": {}}
+        "se (SP): std(agent means, ddof=1)/sqrt(agents); se (XP): delete-one-run jackknife of the "
+        "mean over unordered pairs of different agents (both seat orders pooled); "
+        "deleting a run drops every pair with one of its agents; se_pairs (XP): std(pair means, "
+        "ddof=1)/sqrt(pairs), which treats pairs that share an agent as independent; se_games: "
+        "std(all games, ddof=1)/sqrt(games)"), "methods": {}}
     summaries = {}
     for m in methods:
         probe = make_vec_env(dataclasses.replace(m.env, other_play=False), 1, seed=0)
@@ -351,8 +417,12 @@ def write_outputs(methods: Sequence[Method], results: Mapping[str, Mapping[tuple
         probe.close()
         entry = method_report(m, results[m.name], names, out)
         report["methods"][m.name] = entry
-        summaries[m.name] = analysis.method_summary(results[m.name], list(range(len(m.agents))))
+        summaries[m.name] = analysis.method_summary(results[m.name], list(range(len(m.agents))),
+                                                    [a.run for a in m.agents])
     rows = analysis.table_rows(summaries)
+    if partner_results and any(partner_results.values()):  # --partner given
+        _partner_outputs(methods, summaries, results, partner_results, partner_reference or {},
+                         report, rows, out)
     with (out / "table.csv").open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -361,3 +431,32 @@ def write_outputs(methods: Sequence[Method], results: Mapping[str, Mapping[tuple
     path = out / "results.json"
     path.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
     return rows, path
+
+
+def _partner_outputs(methods: Sequence[Method], summaries: Mapping[str, Mapping[str, Any]],
+                     results: Mapping[str, Mapping[tuple[int, int], PairResult]],
+                     partner_results: Mapping[str, Mapping[str, Mapping[tuple[int, int], PairResult]]],
+                     partner_reference: Mapping[str, Mapping[str, PairResult]],
+                     report: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> None:
+    """The partner games' parts of results.json, table.csv (in place) and partners.png."""
+    bars: dict[str, dict[str, tuple[float | None, float | None, list[float]]]] = {}
+    for m, row in zip(methods, rows, strict=True):
+        k = len(m.agents)
+        labels = [a.label for a in m.agents]
+        entry = report["methods"][m.name].setdefault("partners", {})
+        sp, xp = summaries[m.name]["sp"], summaries[m.name]["xp"]
+        bars[m.name] = {"SP": (sp.mean, sp.se, [float(results[m.name][(i, i)].scores.mean()) for i in range(k)])}
+        if xp is not None:
+            units = analysis.xp_units(list(range(k)))
+            bars[m.name]["XP"] = (xp.mean, xp.se, [float(np.mean([results[m.name][p].scores.mean() for p in u]))
+                                                   for u in units])
+        for p, res in partner_results.get(m.name, {}).items():
+            entry[p] = hle_partners.partner_entry(res, labels, partner_reference.get(m.name, {}).get(p))
+            summary = hle_partners.partner_summary(res, range(k))
+            row.update(hle_partners.partner_columns(p, summary))
+            per_agent = [float(np.concatenate([res[u].scores for u in unit]).mean())
+                         for unit in hle_partners.partner_units(range(k))]
+            bars[m.name][p] = (None if summary is None else summary.mean,
+                               None if summary is None else summary.se, per_agent)
+    (out / "partners.png").write_bytes(hle_partners.scores_figure_png(
+        bars, "mean score +/- one SE (table.csv se); dots: agents (XP: pairs of agents)"))

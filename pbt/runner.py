@@ -13,13 +13,16 @@ The run directory's layout (config.yaml, tb/, checkpoints/, .lock and the names 
 checkpoint) is named once, in `pbt.base.layout`.
 
 Checkpoints: every `checkpoint.every_s` while the budget lasts, once at the end (before
-the final evaluation; not again when nothing changed since the last one), and on Ctrl-C
-between two loop iterations (see `StopOnInterrupt`).
+the final evaluation; not again when nothing changed since the last one), and on Ctrl-C,
+SIGTERM or SIGHUP between two loop iterations (see `StopOnInterrupt`), and before stopping
+when TensorBoard cannot be written (`stop_on_log_failure`).
 """
 
 from __future__ import annotations
 
 import abc
+import contextlib
+import secrets
 import signal
 import threading
 import time
@@ -53,9 +56,10 @@ from pbt.checkpoint import (
 from pbt.evaluation import evaluation_report
 from pbt.metrics import RunMetrics
 from pbt.pool_config import RESUME_MAY_CHANGE, PoolConfig, config_defaults
+from pbt.preflight import check_resume_state, check_run_dir
 from pbt.schedule import Coordinator
 from pbt.snapshots import SnapshotStore
-from pbt.tb_logger import TBLogger
+from pbt.tb_logger import TBLogger, TBWriteError
 from pbt.trainer import PolicyTrainer, TrainResult
 from replay.checkpoint import load_state, save_state
 
@@ -97,49 +101,69 @@ def _saver(state: dict[str, Any]) -> Callable[[Path], None]:
     return lambda path: save_state(path, state)
 
 
-class StopOnInterrupt:
-    """Ctrl-C (SIGINT) while a run loop runs, so that a checkpoint can be written.
+# What stops a run the way Ctrl-C does: `timeout`, `kill`, SLURM and Kubernetes send SIGTERM,
+# a closed terminal SIGHUP; each would otherwise end the process at once, without a checkpoint.
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
+                     if hasattr(signal, name))
 
-    The first Ctrl-C only sets `requested`: the loop stops at the end of its iteration,
-    where the runner is consistent, and writes a checkpoint. A second one before that
-    write stops at once (KeyboardInterrupt, no checkpoint). While `writing`, one more
-    Ctrl-C is answered with a line and the write goes on; the next aborts it (the staged
+
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by a stop signal (`STOP_SIGNALS`); `signum` says which one (the CLI exits
+    with 128 + signum, as a shell reports a process that signal ended)."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class StopOnInterrupt:
+    """Ctrl-C (SIGINT), SIGTERM or SIGHUP while a run loop runs, so that a checkpoint can be
+    written.
+
+    The first such signal only sets `requested` (and `signum`): the loop stops at the end
+    of its iteration, where the runner is consistent, and writes a checkpoint. A second one
+    before that write stops at once (`Interrupted`, no checkpoint). While `writing`, one
+    more is answered with a line and the write goes on; the next aborts it (the staged
     checkpoint is dropped, the previous one is untouched). Outside the main thread (where
-    no signal arrives) it installs nothing.
+    no signal arrives) it installs nothing. The handlers it replaced (Ray's SIGTERM handler
+    among them) are put back on leaving.
     """
 
     def __init__(self, log: Callable[[str], None]):
         self.log = log
         self.requested = False
         self.writing = False
+        self.signum: int = signal.SIGINT
         self._warned_writing = False
-        self._previous: Any = None
-        self._installed = False
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> StopOnInterrupt:
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
-            self._installed = True
+            for sig in STOP_SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._on_signal)
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._installed:
-            signal.signal(signal.SIGINT, self._previous if self._previous is not None
-                          else signal.default_int_handler)
-            self._installed = False
+        for sig, previous in self._previous.items():
+            if previous is None:  # installed from outside Python: the nearest Python default
+                previous = signal.default_int_handler if sig == signal.SIGINT else signal.SIG_DFL
+            signal.signal(sig, previous)
+        self._previous = {}
 
-    def _on_sigint(self, signum: int, frame: Any) -> None:
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        why = "" if signum == signal.SIGINT else f" ({signal.Signals(signum).name} received)"
         if self.writing:
             if self._warned_writing:
-                raise KeyboardInterrupt
+                raise Interrupted(signum)
             self._warned_writing = True
-            self.log("interrupt: a checkpoint is being written; Ctrl-C once more aborts it "
-                     "(the previous checkpoint stays intact)")
+            self.log(f"interrupt: a checkpoint is being written{why}; Ctrl-C once more aborts "
+                     "it (the previous checkpoint stays intact)")
             return
         if self.requested:
-            raise KeyboardInterrupt
+            raise Interrupted(signum)
         self.requested = True
-        self.log("interrupt: stopping after the current step to write a checkpoint "
+        self.signum = signum
+        self.log(f"interrupt: stopping after the current step to write a checkpoint{why} "
                  "(Ctrl-C again to stop at once, without one)")
 
 
@@ -156,6 +180,10 @@ class RunnerBase(abc.ABC):
         self.elapsed_before = 0.0  # wall seconds of earlier sessions of this run (resume)
         self.cpu_before = 0.0  # CPU seconds of this process in earlier sessions (resume)
         self.resumes = 0  # sessions before this one (0: a fresh run); seeds the rollout workers
+        if self.resume_from is None:
+            # every path the run writes is usable, and no other run lives here (its
+            # checkpoints, config.yaml and events would be overwritten or mixed with ours)
+            check_run_dir(self.logdir, "logdir")
         # One run at a time in a run directory: the lock comes before anything there is read
         # (another run may be writing checkpoints) or written; a directory that is not there
         # yet is locked right after it is made. It is held until run() ends (or release()).
@@ -174,7 +202,11 @@ class RunnerBase(abc.ABC):
             if self.resume_from is None:
                 self._write_config()  # a resume writes it once restore() has succeeded
             self.ckpt_root = self.layout.checkpoints
-            self.ckpt_writer = CheckpointWriter(self.ckpt_root, keep=cfg.checkpoint.keep, log=self.log)
+            # a resumed run keeps its run id, so it prunes its own older checkpoints only
+            run_id = (self._resume_reader.manifest.get("run") if self._resume_reader is not None
+                      else secrets.token_hex(8))
+            self.ckpt_writer = CheckpointWriter(self.ckpt_root, keep=cfg.checkpoint.keep, log=self.log,
+                                                run_id=run_id)
         except BaseException:
             self.release()
             raise
@@ -211,9 +243,24 @@ class RunnerBase(abc.ABC):
         try:  # every state loads now, so restore() cannot fail half way on a bad file
             self._resume_states = {name: reader.load_state(name) for name in reader.names
                                    if reader.manifest["files"][name]["kind"] == "state"}
+            # counters, coordinator state and replay sizes fit this config and this machine
+            check_resume_state(reader, self.cfg, self._resume_states)
         except CheckpointError as err:
             raise CheckpointError(f"{err}{resume_hint(path)}") from None
         return reader
+
+    def abandon(self) -> None:
+        """A run that could not start (local Ray did not come up): undo what starting a fresh
+        run wrote (config.yaml, the empty checkpoints/, the run directory when it is left
+        empty) and let go of the lock, so the same command can simply be run again."""
+        if self.resume_from is None and self.last_checkpoint is None:
+            self.layout.config.unlink(missing_ok=True)
+            for empty in (self.layout.checkpoints, self.layout.tb):
+                with contextlib.suppress(OSError):
+                    empty.rmdir()
+        self.release()
+        with contextlib.suppress(OSError):
+            self.logdir.rmdir()  # only when nothing else is there
 
     def release(self) -> None:
         """Let go of the run directory (its lock); run() does it when it ends."""
@@ -290,11 +337,22 @@ class RunnerBase(abc.ABC):
         return self.checkpoint(final)
 
     def checkpoint_on_interrupt(self, stop: StopOnInterrupt) -> None:
-        """The loop stopped on Ctrl-C, between iterations: write a checkpoint (a further
-        Ctrl-C is handled by `stop`), then raise KeyboardInterrupt for the caller."""
+        """The loop stopped on a stop signal, between iterations: write a checkpoint (a
+        further signal is handled by `stop`), then raise `Interrupted` for the caller."""
         stop.writing = True
         self.checkpoint_if_changed()
-        raise KeyboardInterrupt
+        raise Interrupted(stop.signum)
+
+    def stop_on_log_failure(self, err: TBWriteError) -> None:
+        """TensorBoard could not be written (a full disk, most likely): try a checkpoint of
+        now, then stop with one line saying what there is to resume from (a failed checkpoint
+        says so itself, naming the previous one)."""
+        try:
+            path = self.checkpoint_if_changed()
+        except CheckpointError as ckpt_err:
+            raise TBWriteError(f"{err}; {ckpt_err}") from None
+        raise TBWriteError(f"{err}; checkpoint {path} is complete: make room, then continue with "
+                           f"--resume {self.logdir}") from None
 
     def restore(self, where: str | Path) -> None:
         reader = self._resume_reader
@@ -309,11 +367,17 @@ class RunnerBase(abc.ABC):
 
         learners = {p: state(layout.learner_state(p)) for p in self.policy_ids}
         buffers = None
-        if reader.meta.get("replay_saved"):
-            buffers = {p: load_state(reader.file(layout.replay_file(p))) for p in self.policy_ids}
-        store = state(layout.STORE_STATE)
-        self.coord.load_state_dict(state(layout.COORDINATOR_STATE))
-        self.load_components(learners, buffers, store)
+        try:  # a state that passed its sha256 but does not fit this run's components: one line
+            if reader.meta.get("replay_saved"):
+                buffers = {p: load_state(reader.file(layout.replay_file(p))) for p in self.policy_ids}
+            store = state(layout.STORE_STATE)
+            self.coord.load_state_dict(state(layout.COORDINATOR_STATE))
+            self.load_components(learners, buffers, store)
+        except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as err:
+            first = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
+            raise CheckpointError(f"checkpoint {path}: its states do not fit this run's components "
+                                  f"({type(err).__name__}: {first}); the checkpoint is corrupted "
+                                  f"or was tampered with{resume_hint(path)}") from None
         # warm-up restarts from what the buffers hold (nothing when the replay was not saved)
         self.coord.set_stored(self.buffer_counts())
         self.elapsed_before = float(reader.meta.get("elapsed_s", 0.0))
@@ -459,11 +523,17 @@ class SerialRunner(RunnerBase):
         self.store.load_state_dict(store)
 
     def log_scalars(self, step: int, scalars: dict[str, float]) -> None:
-        self.tb.scalars(step, scalars)
+        try:
+            self.tb.scalars(step, scalars)
+        except TBWriteError as err:
+            self.stop_on_log_failure(err)
 
     def log_images(self, step: int, images: dict[str, bytes]) -> None:
-        for tag, png in images.items():
-            self.tb.image(tag, step, png)
+        try:
+            for tag, png in images.items():
+                self.tb.image(tag, step, png)
+        except TBWriteError as err:
+            self.stop_on_log_failure(err)
 
     # loop
     def _train(self, policy_id: int) -> TrainResult:
@@ -473,6 +543,8 @@ class SerialRunner(RunnerBase):
         self.metrics.on_update(policy_id, result.extras)
         if result.published is not None:
             self.coord.record_publish(policy_id, result.published)
+        for event in result.events:  # the repairing guard's restores
+            self.log(f"{policy_name(policy_id, self.n)}: {event}")
         return result
 
     def run(self) -> RunSummary:

@@ -34,7 +34,7 @@ Serial runtime: ``may_update(p)`` before each single update, then
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -56,9 +56,20 @@ class PopulationConfig:
     Algorithm 1 plays one of each per iteration: 1.0."""
     br_sp_weight: float = 1.0
     """SP games of the BR, relative to the SP games of one member (Algorithm 1: 1.0)."""
+    br_weighting: Literal["eq7", "equal"] = "eq7"
+    """How one BR update weighs its self-play against its cross-play (`batch_plan`,
+    docs/design.md §10). 'eq7': as eq. 7, J(BR) + sum_i J_XP(BR, pi_i), cross-play n:1
+    against self-play: the BR's learner.batch_size + xp_batch_size episodes per update are
+    split n:1 between its XP and SP batches and the two batch losses weighted 2n/(n+1) and
+    2/(n+1), so every episode weighs the same and the update costs what it did (its warm-up
+    waits until its XP buffer holds that larger batch). 'equal':
+    learner.batch_size SP + xp_batch_size XP episodes, losses 1:1 (every run before this key).
+    Members are 1:1 either way (eq. 7: J(pi_i) + J_XP(BR, pi_i))."""
 
     def __post_init__(self) -> None:
         check(self.n_members >= 1, "n_members", f"must be >= 1, got {self.n_members}")
+        check(self.br_weighting in ("eq7", "equal"), "br_weighting",
+              f"must be 'eq7' or 'equal', got {self.br_weighting!r}")
         check(self.xp_weight >= 0, "xp_weight", f"must be >= 0, got {self.xp_weight}")
         check(self.br_sp_weight >= 0, "br_sp_weight", f"must be >= 0, got {self.br_sp_weight}")
         if self.train_br:
@@ -73,6 +84,39 @@ class PopulationConfig:
     @property
     def br(self) -> int | None:
         return br_id(self.n_members) if self.train_br else None
+
+
+@dataclass(frozen=True)
+class BatchPlan:
+    """What one update of a learner samples and how its two batch losses are weighted."""
+
+    sp: int
+    """SP episodes per update."""
+    xp: int
+    """XP episodes per update (0: the learner has no XP buffer)."""
+    sp_weight: float
+    """Weight of the SP batch's loss (TD + aux, each a mean over the batch)."""
+    xp_weight: float
+    """Weight of the XP batch's loss."""
+
+
+def batch_plan(pop: PopulationConfig, policy_id: int, sp_batch: int, xp_batch: int) -> BatchPlan:
+    """The batch sizes and loss weights of learner `policy_id` (docs/design.md §10).
+
+    `sp_batch`, `xp_batch`: learner.batch_size and xp_batch_size. Members, and the BR under
+    'equal', get (sp_batch, xp_batch) with weights 1:1. The BR under 'eq7' (n members) gets the
+    same total T = sp_batch + xp_batch split as xp = round(T n / (n + 1)) (kept in [1, T - 1]),
+    sp = T - xp, with weights 2/(n+1) on SP and 2n/(n+1) on XP: in expectation its loss is
+    eq. 7's J(BR) + sum_i J_XP(BR, pi_i) up to the factor 2/(n+1), whatever the rounding.
+    """
+    if pop.br is None:
+        return BatchPlan(sp_batch, 0, 1.0, 1.0)
+    if policy_id != pop.br or pop.br_weighting == "equal":
+        return BatchPlan(sp_batch, xp_batch, 1.0, 1.0)
+    n = pop.n_members
+    total = sp_batch + xp_batch
+    xp = min(max(int(total * n / (n + 1) + 0.5), 1), total - 1)
+    return BatchPlan(total - xp, xp, 2.0 / (n + 1), 2.0 * n / (n + 1))
 
 
 @dataclass
@@ -243,8 +287,9 @@ class Coordinator:
         return self.br is not None
 
     def batch_sizes(self, policy_id: int) -> tuple[int, int]:
-        """(SP, XP) episodes per update of learner `policy_id`."""
-        return (self.sp_batch, self.xp_batch if self.trains_on_xp(policy_id) else 0)
+        """(SP, XP) episodes per update of learner `policy_id` (`batch_plan`)."""
+        plan = batch_plan(self.pop, policy_id, self.sp_batch, self.xp_batch)
+        return (plan.sp, plan.xp if self.trains_on_xp(policy_id) else 0)
 
     def _inserted(self, policy_id: int) -> int:
         return self.inserted.get((policy_id, "sp"), 0) + self.inserted.get((policy_id, "xp"), 0)
@@ -268,10 +313,12 @@ class Coordinator:
         sp_now = sp_in - self.warm_offset.get((policy_id, "sp"), 0)
         xp_now = xp_in - self.warm_offset.get((policy_id, "xp"), 0)
         warm = self.flow.warmup_episodes
-        if sp_now < warm or (self.trains_on_xp(policy_id) and xp_now < warm):
+        spb, xpb = self.batch_sizes(policy_id)
+        # a buffer is never sampled below its batch: PoolConfig keeps warm >= the configured
+        # sizes, and an eq7 BR, whose XP batch is larger, waits for that many (`batch_plan`)
+        if sp_now < max(warm, spb) or (self.trains_on_xp(policy_id) and xp_now < max(warm, xpb)):
             self.blocked[policy_id] = "warmup"
             return False
-        spb, xpb = self.batch_sizes(policy_id)
         spi = self.flow.max_samples_per_insert
         if spi > 0 and self._committed(policy_id) + spb + xpb > spi * (sp_in + xp_in):
             self.blocked[policy_id] = "samples_per_insert"

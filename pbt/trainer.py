@@ -14,12 +14,13 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from pbt.base.core import Learner, Replay, Snapshot, Store
 from pbt.builder import sample_key
+from pbt.evaluation import Evaluator
 from pbt.pool_config import PoolConfig
 
 
@@ -43,6 +44,28 @@ class TrainResult:
     priorities and flags left out); {} when the call ran no update."""
     seconds: float = 0.0
     """Wall seconds the call took."""
+    events: list[str] = field(default_factory=list)
+    """Lines for the run's log: the repairing guard's restores in this call (mode 'restore')."""
+
+
+def greedy_sp_eval(cfg: PoolConfig, policy_id: int) -> Callable[[Mapping[str, Any]], float]:
+    """The repairing guard's estimate (`learner.trajedi.guard`, mode 'restore'): weights ->
+    the mean score of `eval_games` greedy self-play games of policy `policy_id` on the fixed
+    decks of `eval_seed` (true colours, on the CPU). The networks are built at the first call
+    and reloaded after; each call deals the same games."""
+    g = cfg.learner.trajedi.guard
+    env_cfg = dataclasses.replace(cfg.game_config, other_play=False)
+    held: list[Evaluator] = []
+
+    def evaluate(weights: Mapping[str, Any]) -> float:
+        if not held:
+            held.append(Evaluator(env_cfg, {policy_id: cfg.network}, {policy_id: weights}, "cpu"))
+        else:
+            held[0].nets[policy_id].load_state_dict(weights)
+        games = held[0].play((policy_id, policy_id), g.eval_games, g.eval_seed)
+        return float(games.scores.mean())
+
+    return evaluate
 
 
 def scalar_extras(extras: Mapping[str, Any]) -> dict[str, float]:
@@ -61,9 +84,12 @@ class PolicyTrainer:
     """
 
     def __init__(self, learner: Learner, replay: Replay, store: Store, *, n_members: int,
-                 publish_every: int, needs_members: bool):
+                 publish_every: int, needs_members: bool,
+                 guard_eval: Callable[[Mapping[str, Any]], float] | None = None):
         """`needs_members`: the learner evaluates the other members' snapshots (TrajeDi term
-        or its monitor); otherwise it is given none and they are never fetched."""
+        or its monitor); otherwise it is given none and they are never fetched. `guard_eval`:
+        the repairing guard's evaluation (`greedy_sp_eval`), for a learner whose guard mode is
+        'restore' (it has `guard_due` / `guard_check`); None: no checks."""
         if publish_every < 1:
             raise ValueError(f"PolicyTrainer: publish_every must be >= 1, got {publish_every}")
         self.learner = learner
@@ -74,6 +100,8 @@ class PolicyTrainer:
         self.needs_members = needs_members
         self.version_offset = 0
         self.members: dict[int, Snapshot] = {}  # the latest snapshot fetched of each member
+        self.guard_eval = guard_eval
+        self.guard_eval_s = 0.0  # wall seconds spent in guard evaluations (this process)
 
     @classmethod
     def of(cls, cfg: PoolConfig, learner: Learner, replay: Replay, store: Store) -> PolicyTrainer:
@@ -81,8 +109,10 @@ class PolicyTrainer:
         n, tcfg = cfg.population.n_members, cfg.learner.trajedi
         # what the learner evaluates members for (R2D2Learner.update): members only, n >= 2
         needs = learner.policy_id < n and n >= 2 and (tcfg.alpha > 0.0 or tcfg.monitor)
+        restoring = getattr(learner, "restorer", None) is not None
         return cls(learner, replay, store, n_members=n, publish_every=cfg.flow.publish_every,
-                   needs_members=needs)
+                   needs_members=needs,
+                   guard_eval=greedy_sp_eval(cfg, learner.policy_id) if restoring else None)
 
     @property
     def policy_id(self) -> int:
@@ -116,6 +146,7 @@ class PolicyTrainer:
         extras: dict[str, Any] = {}
         sampled = done = 0
         published: int | None = None
+        events: list[str] = []
         for _ in range(n):
             batches = self.replay.sample()
             if batches is None:  # too few episodes stored; the runtime asks again later
@@ -126,7 +157,30 @@ class PolicyTrainer:
                                           extras.get("xp_priorities"))
             sampled += len(sp.indices) + (len(xp.indices) if xp is not None else 0)
             done += 1
-            if self.learner.num_updates % self.publish_every == 0:
+            # a restore is published at once, as the version of this update (never published
+            # before: versions only grow), so the BR and the other members see it next
+            if (self._guard_check(extras, events)
+                    or self.learner.num_updates % self.publish_every == 0):
                 published = self.publish()
         return TrainResult(self.policy_id, self.learner.num_updates, done, sampled, published,
-                           scalar_extras(extras), time.perf_counter() - t0)
+                           scalar_extras(extras), time.perf_counter() - t0, events)
+
+    def _guard_check(self, extras: dict[str, Any], events: list[str]) -> bool:
+        """The repairing guard's check when one is due (docs/design.md §11): evaluate the
+        weights, let the learner keep or restore; its scalars into `extras`. True: restored."""
+        learner: Any = self.learner  # an R2D2Learner with guard mode 'restore'
+        if self.guard_eval is None or not learner.guard_due():
+            return False
+        t0 = time.perf_counter()
+        estimate = self.guard_eval(learner.snapshot().weights)
+        self.guard_eval_s += time.perf_counter() - t0
+        g = learner.guard_check(estimate)
+        restored = bool(g.pop("restored"))
+        lost = int(g.pop("updates_lost_now"))
+        extras.update(g, guard_eval_s=self.guard_eval_s)
+        if restored:
+            events.append(f"guard: restored the last good snapshot at update {learner.num_updates}"
+                          f" (greedy SP {estimate:.2f} < floor {g['guard_reference']:.2f}; "
+                          f"{lost} updates undone; restore {int(g['guard_restores'])}, alpha now "
+                          f"{g['alpha_eff']:.4g})")
+        return restored

@@ -88,40 +88,44 @@ def collate(episodes: Sequence[Episode], learner_id: int, is_weight: np.ndarray 
     if obs_dim is not None and D != packed_width(obs_dim):
         raise ValueError(f"collate: packed obs of episode 0 are {D} bytes wide; obs_dim {obs_dim} "
                          f"packs into {packed_width(obs_dim)}")
-    lengths = np.empty(B, dtype=np.int64)
-    train_seat = np.empty((B, 2), dtype=bool)
-    policy_ids = np.empty((B, 2), dtype=np.int64)
-    policy_versions = np.empty((B, 2), dtype=np.int64)
-    for b, ep in enumerate(episodes):
-        if ep.kind != kind:
-            raise ValueError(f"collate: mixed kinds in one batch: episode 0 is {kind!r}, "
-                             f"episode {b} is {ep.kind!r}")
-        if (ep.obs.shape[2], ep.legal.shape[2], ep.aux.shape[2]) != (D, A, H):
-            raise ValueError(f"collate: episode {b} has (D, A, H) = "
-                             f"{(ep.obs.shape[2], ep.legal.shape[2], ep.aux.shape[2])}, "
-                             f"episode 0 has {(D, A, H)}")
-        lengths[b] = ep.acting.shape[0]
-        seats = (ep.policy_ids[0] == learner_id, ep.policy_ids[1] == learner_id)
-        if not (seats[0] or seats[1]):
-            raise ValueError(f"collate: learner {learner_id} controlled no seat of episode {b} "
-                             f"(policy_ids {tuple(ep.policy_ids)}, kind {ep.kind!r}); "
-                             "sample a buffer with the learner that owns it")
-        train_seat[b] = seats
-        policy_ids[b] = ep.policy_ids
-        policy_versions[b] = ep.policy_versions
+    # One pass over the episodes collects what the checks read; the checks then run on arrays.
+    kinds = [ep.kind for ep in episodes]
+    dims = np.array([(ep.obs.shape[2], ep.legal.shape[2], ep.aux.shape[2]) for ep in episodes])
+    lengths = np.array([ep.acting.shape[0] for ep in episodes], dtype=np.int64)
+    policy_ids = np.array([ep.policy_ids for ep in episodes], dtype=np.int64).reshape(B, 2)
+    policy_versions = np.array([ep.policy_versions for ep in episodes], dtype=np.int64).reshape(B, 2)
+    train_seat = policy_ids == learner_id                              # [B, 2]
+    if kinds.count(kind) != B:
+        b = next(i for i, k in enumerate(kinds) if k != kind)
+        raise ValueError(f"collate: mixed kinds in one batch: episode 0 is {kind!r}, "
+                         f"episode {b} is {kinds[b]!r}")
+    bad = np.flatnonzero((dims != (D, A, H)).any(1))
+    if bad.size:
+        b = int(bad[0])
+        raise ValueError(f"collate: episode {b} has (D, A, H) = {tuple(int(x) for x in dims[b])}, "
+                         f"episode 0 has {(D, A, H)}")
+    bad = np.flatnonzero(~train_seat.any(1))
+    if bad.size:
+        b = int(bad[0])
+        raise ValueError(f"collate: learner {learner_id} controlled no seat of episode {b} "
+                         f"(policy_ids {tuple(episodes[b].policy_ids)}, kind {kinds[b]!r}); "
+                         "sample a buffer with the learner that owns it")
     T = int(lengths.max())
     noop = A - 1
 
     # name -> [B, T, ...]: obs [B, T, 2, D] (D: packed bytes if obs_dim), legal [B, T, 2, A],
     # action [B, T, 2], acting, reward, logp_mu [B, T], aux and aux_mask [B, T, 2, H]
     out = {spec.name: _padded(spec, B, T, {"D": D, "A": A, "H": H}) for spec in STEP_SPECS}
-    onehot_noop = [out[s.name] for s in STEP_SPECS if s.pad == NOOP and s.dims[-1] == "A"]
-    for b, ep in enumerate(episodes):
-        t = int(lengths[b])
-        for name, arr in out.items():
-            arr[b, :t] = getattr(ep, name)
-        for arr in onehot_noop:
-            arr[b, t:, ..., noop] = True
+    # Every field is written in one scatter: the episodes' steps concatenated ([sum T_b, ...])
+    # go to rows (b, t < T_b), in episode order (one numpy call per field, not per episode).
+    rows_b = np.repeat(np.arange(B), lengths)                          # [sum T_b]
+    rows_t = np.arange(rows_b.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    for name, arr in out.items():
+        arr[rows_b, rows_t] = np.concatenate([getattr(ep, name) for ep in episodes])
+    pad_rows = np.arange(T)[None, :] >= lengths[:, None]               # [B, T] padding steps
+    for s in STEP_SPECS:
+        if s.pad == NOOP and s.dims[-1] == "A":
+            out[s.name][pad_rows, ..., noop] = True
     if obs_dim is not None:
         out["obs"] = unpack_obs(out["obs"], obs_dim)        # [B, T, 2, obs_dim]
     mask = np.arange(T)[None, :] < lengths[:, None]         # [B, T]

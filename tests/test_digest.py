@@ -43,9 +43,13 @@ RUNS = {
                "--set", "checkpoint.every_s=0", "--set", "logging.progress_every_s=60"],
 }
 
+# Re-pinned for issue 19: the learner runs its online and target networks once over the SP
+# and XP batches together (`R2D2Learner._joint_forward`), which changes the float order of the
+# batched GEMMs and of the weight gradients' sums; tests/test_learner_joint.py shows losses,
+# priorities and gradients agree with separate passes to float32 rounding (1e-5 relative).
 DIGESTS = {
-    "hanabi": "4c9ab8aeb44228992b7ce3aa84d9526245251fa394896fc9f049a01aa9bac34f",
-    "signal": "e599c758b574ddb0a9f1ba265b4c18dce9169e6eb4cc9373d71aa7955a78f8e1",
+    "hanabi": "6465cbe063a41ebc0d7f033894ecf3274d62129067cd9da2680ebedb0191d51e",
+    "signal": "11f7478fff4da52513048353e99d6dc8683daa71ca7ca2ff61d43203a87b5501",
 }
 
 

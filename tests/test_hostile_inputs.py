@@ -143,8 +143,9 @@ def test_duplicate_yaml_keys_are_refused_with_key_and_line(tmp_path, capsys):
 
 def test_strict_loader_keeps_legitimate_yaml():
     # merge keys may repeat a merged key (that is what they are for); aliases and
-    # equal keys in different mappings are fine; a recursive alias is walked once
-    data = parse_yaml("base: &b {lr: 1, n: 2}\nx:\n  <<: *b\n  lr: 3\ny: {lr: 4}\nz: &r [*r]\n")
+    # equal keys in different mappings are fine (a recursive alias is refused: see
+    # test_hostile_inputs_round2.py)
+    data = parse_yaml("base: &b {lr: 1, n: 2}\nx:\n  <<: *b\n  lr: 3\ny: {lr: 4}\n")
     assert data["x"] == {"lr": 3, "n": 2} and data["y"] == {"lr": 4}
     assert parse_yaml("a: 1\n'1': x\n1: y\n") == {"a": 1, "1": "x", 1: "y"}  # str vs int keys
     with pytest.raises(ConfigError, match=r"^not valid YAML: .* at line 2, column 1 \(while "
@@ -377,7 +378,7 @@ def test_write_probe_leaves_nothing_behind(tmp_path):
 
 TINY = {"runtime": "serial", "env": {"colors": 2, "ranks": 2, "hand_size": 2, "max_information_tokens": 3},
         "network": {"ff_hidden": 8, "lstm_hidden": 8, "lstm_layers": 1},
-        "learner": {"batch_size": 4}, "xp_batch_size": 4, "flow": {"warmup_episodes": 4},
+        "learner": {"batch_size": 4}, "xp_batch_size": 4, "flow": {"warmup_episodes": 8},
         "replay": {"capacity": 16}, "population": {"n_members": 2, "train_br": True}}
 
 

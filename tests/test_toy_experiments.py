@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -161,3 +162,116 @@ def test_matrix_game_learning(tmp_path):
     for s in ("trajedi_br", "pool_br", "individual"):
         assert res[s]["sp"] > 0.95
     assert res["individual"]["xp"] < 0.8
+
+
+# ------------------------------------------------------- exact expected gradients (Fig 4)
+def _pure_logits(cells, m=4, k=3, big=60.0):
+    """[1, P, 2, A] logits of near-deterministic joint policies on the given (row, col) cells."""
+    import torch
+    out = torch.zeros(1, len(cells), 2, max(m, k), dtype=torch.float64)
+    for p, (r, c) in enumerate(cells):
+        out[0, p, 0, r] = big
+        out[0, p, 1, c] = big
+    return out
+
+
+@pytest.mark.parametrize("estimator", ["tangent", "exact"])
+def test_exact_objective_on_pure_configurations_by_hand(estimator):
+    """Robust pair (r1c1, r2c1) + BR r1c1: SP 3, XP 1 + 1, JSD log 2 -> 5 + alpha log 2.
+    Diverse block pair (r3c2, r4c3) + BR r3c2: SP 3, XP 1 + (0.6 + 0.6)/2 -> 4.6 + alpha log 2.
+    (For distinct deterministic members the tangent bound is tight: n delta_hat = 1 on each's
+    own trajectory.) Collapse on r3c2: 5 + alpha JSD = 5 exactly; the tangent bound there is
+    log 2 + 1 - n delta_hat = log 2 + 1 - 2 = log 2 - 1 < 0."""
+    import torch
+
+    from agents.tabular import TableSpec
+    from envs.toys import matrix_game as make_game
+    cfg = load_config(MatrixGameConfig, {"estimator": estimator})
+    spec = TableSpec.from_game(make_game(cfg.payoff))
+    alpha = 0.7
+    for cells, want in [([(0, 0), (1, 0), (0, 0)], 5 + alpha * math.log(2)),
+                        ([(2, 1), (3, 2), (2, 1)], 4.6 + alpha * math.log(2)),
+                        ([(2, 1), (2, 1), (2, 1)],
+                         5.0 + (alpha * (math.log(2) - 1) if estimator == "tangent" else 0.0))]:
+        with torch.no_grad():
+            got = matrix_game.exact_objective(_pure_logits(cells), 2, alpha, spec, cfg)
+        assert float(got) == pytest.approx(want, abs=1e-9), cells
+    from launch.matrix_game_sweep import pure_value
+    M = np.asarray(cfg.payoff)
+    assert pure_value(M, [(0, 0), (1, 0)], (0, 0), alpha) == pytest.approx(5 + alpha * math.log(2))
+    assert pure_value(M, [(2, 1), (3, 2)], (2, 1), alpha) == pytest.approx(4.6 + alpha * math.log(2))
+
+
+@pytest.mark.parametrize("estimator, gamma", [("tangent", 1.0), ("exact", 1.0), ("exact", 0.5)])
+def test_exact_gradient_matches_finite_differences(estimator, gamma):
+    """The autograd gradient of `exact_objective` (what gradients=exact ascends) against central
+    differences of the same exact objective, coordinate by coordinate, for 2 runs of 2 members +
+    BR with random logits (error O(h^2) ~ 1e-10)."""
+    import torch
+
+    from agents.tabular import TableSpec
+    from envs.toys import matrix_game as make_game
+    cfg = load_config(MatrixGameConfig, {"estimator": estimator, "gamma": gamma})
+    spec = TableSpec.from_game(make_game(cfg.payoff))
+    x = torch.randn(2, 3, 2, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    x = x.requires_grad_(True)
+    f = lambda z: matrix_game.exact_objective(z, 2, 1.3, spec, cfg)  # noqa: E731
+    (g,) = torch.autograd.grad(f(x), x)
+    h = 1e-5
+    fd = torch.zeros_like(x)
+    with torch.no_grad():
+        for idx in np.ndindex(*x.shape):
+            e = torch.zeros_like(x)
+            e[idx] = h
+            fd[idx] = (f(x + e) - f(x - e)) / (2 * h)
+    legal = spec.legal.expand_as(x)
+    torch.testing.assert_close(g[legal], fd[legal], atol=1e-8, rtol=1e-6)
+    assert float(g[~legal].abs().max()) == 0.0  # illegal (padding) actions get no gradient
+    assert float(g.abs().max()) > 1e-3
+
+
+def test_exact_gradient_is_the_expected_sampled_gradient_of_the_returns():
+    """alpha = 0: the sampled REINFORCE loss (scheme_loss) averaged over many draws approaches
+    minus the exact gradient; tolerance 6 standard errors of the mean over draws."""
+    import torch
+
+    from agents.tabular import TableSpec
+    from envs.toys import matrix_game as make_game
+    cfg = load_config(MatrixGameConfig, {"batch_size": 16})
+    spec = TableSpec.from_game(make_game(cfg.payoff))
+    x = torch.randn(1, 3, 2, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    x = x.requires_grad_(True)
+    (g_exact,) = torch.autograd.grad(matrix_game.exact_objective(x, 2, 0.0, spec, cfg), x)
+    gen = torch.Generator().manual_seed(3)
+    draws = []
+    for _ in range(400):
+        loss, _ = matrix_game.scheme_loss(x, 2, 0.0, spec, cfg, gen)
+        draws.append(-torch.autograd.grad(loss, x)[0])
+    d = torch.stack(draws)  # [400, 1, 3, 2, 4]
+    se = d.std(0) / math.sqrt(len(draws))
+    assert bool(((d.mean(0) - g_exact).abs() <= 6 * se + 1e-12).all())
+
+
+def test_matrix_game_cli_exact_gradients(tmp_path):
+    matrix_game.main(["--out", str(tmp_path)] + _sets(TINY_MATRIX + ["gradients=exact"]))
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["config"]["gradients"] == "exact" and res["robust_cells"] == ["r1c1", "r2c1"]
+    for s in ("trajedi_br", "pool_br", "individual"):
+        assert 0.0 <= res[s]["robust_fraction"] <= 1.0
+    with pytest.raises(ConfigError) as info:
+        load_config(MatrixGameConfig, {"gradients": "exact", "guard": {"mode": "lagrange"}})
+    assert info.value.key == "guard.mode"
+
+
+def test_pure_local_optima_of_the_default_matrix():
+    """Hand check of the sweep's explanation table at alpha 1: the robust diverse pair (global
+    optimum, 5 + log 2) and the block's diverse pair with its BR on either convention
+    (4.6 + log 2) are the only pure configurations no single policy can improve."""
+    from launch.matrix_game_sweep import pure_local_optima
+    M = np.asarray(MatrixGameConfig().payoff)
+    got = {(tuple(e["members"]), e["br"]): e["value"] for e in pure_local_optima(M, 2, 1.0)}
+    lg = round(math.log(2), 4)
+    assert got == {(("r1c1", "r2c1"), "r1c1"): pytest.approx(5 + lg, abs=1e-4),
+                   (("r1c1", "r2c1"), "r2c1"): pytest.approx(5 + lg, abs=1e-4),
+                   (("r3c2", "r4c3"), "r3c2"): pytest.approx(4.6 + lg, abs=1e-4),
+                   (("r3c2", "r4c3"), "r4c3"): pytest.approx(4.6 + lg, abs=1e-4)}

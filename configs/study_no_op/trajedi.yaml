@@ -20,7 +20,7 @@ learner:
   trajedi: {alpha: 0.002, gamma: 0.5, estimator: tangent, is_level: local, is_clip: 1.0, monitor: true}
 xp_batch_size: 32
 replay: {capacity: 20000}
-population: {n_members: 2, train_br: true}
+population: {n_members: 2, train_br: true, br_weighting: equal}
 rollout: {num_workers: 1, games_per_worker: 64, steps_per_call: 50}
 flow: {warmup_episodes: 256, max_samples_per_insert: 6.0, publish_every: 10, br_max_staleness: 200}
 budget: {total_env_steps: 100000000, max_wall_s: 390}

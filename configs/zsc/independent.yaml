@@ -24,7 +24,7 @@ learner:
   trajedi: {alpha: 0.0, gamma: 0.5, estimator: tangent, is_level: local, is_clip: 1.0, monitor: false}
 xp_batch_size: 128
 replay: {capacity: 20000}
-population: {n_members: 1, train_br: false}
+population: {n_members: 1, train_br: false, br_weighting: equal}
 rollout: {num_workers: 1, games_per_worker: 256, steps_per_call: 50}
 flow: {warmup_episodes: 512, max_samples_per_insert: 6.0, publish_every: 10, br_max_staleness: 200}
 budget: {total_env_steps: 100000000, max_wall_s: 240}

@@ -29,7 +29,7 @@ learner:
     guard: {mode: lagrange, tolerance: 0.05, lr: 0.3, ema: 0.9, warmup_updates: 0}
 xp_batch_size: 64
 replay: {capacity: 20000}
-population: {n_members: 2, train_br: true}
+population: {n_members: 2, train_br: true, br_weighting: equal}
 rollout: {num_workers: 1, games_per_worker: 256, steps_per_call: 50}
 flow: {warmup_episodes: 512, max_samples_per_insert: 6.0, publish_every: 10, br_max_staleness: 200}
 budget: {total_env_steps: 100000000, max_wall_s: 240}

@@ -32,6 +32,7 @@ import ast
 import dataclasses
 import inspect
 import math
+import reprlib
 import textwrap
 import types
 import typing
@@ -58,6 +59,17 @@ class ConfigError(ValueError):
 
 class _NotFiniteError(ConfigError):
     """A float field got NaN or +-inf (also "1e400", which parses as inf)."""
+
+
+_SHORT = reprlib.Repr()
+_SHORT.maxstring = _SHORT.maxother = 80
+_SHORT.maxlevel, _SHORT.maxlist, _SHORT.maxdict, _SHORT.maxlong = 3, 8, 8, 40
+
+
+def _show(value: Any) -> str:
+    """`repr(value)` cut short: an error message stays one short line whatever a value holds."""
+    text = _SHORT.repr(value)
+    return text if len(text) <= 160 else text[:157] + "..."
 
 
 def check(condition: bool, key: str, message: str) -> None:
@@ -99,13 +111,13 @@ def _convert_union(value: Any, tp: Any, key: str) -> Any:
             raise  # a float arm that got NaN / inf says so, not "expected float or null"
         except ConfigError:
             pass
-    raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key)
+    raise ConfigError(f"expected {_type_name(tp)}, got {_show(value)}", key)
 
 
 def _convert_sequence(value: Any, tp: Any, key: str) -> Any:
     origin = get_origin(tp)
     if not isinstance(value, (list, tuple)):
-        raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key)
+        raise ConfigError(f"expected {_type_name(tp)}, got {_show(value)}", key)
     args = get_args(tp)
     if origin is tuple and args and args[-1] is not Ellipsis:
         if len(args) != len(value):
@@ -120,11 +132,13 @@ def _convert_sequence(value: Any, tp: Any, key: str) -> Any:
 def _convert_scalar(value: Any, tp: Any, key: str) -> Any:
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"expected bool (true/false), got {value!r}", key)
+            raise ConfigError(f"expected bool (true/false), got {_show(value)}", key)
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"expected int, got {value!r}", key)
+            raise ConfigError(f"expected int, got {_show(value)}", key)
+        if not -(2**63) <= value < 2**63:  # no field counts beyond 64 bits (numpy, torch do not)
+            raise ConfigError(f"must fit in 64 bits, got {_show(value)}", key)
         return value
     if tp is float:
         number: float | None = None
@@ -140,14 +154,14 @@ def _convert_scalar(value: Any, tp: Any, key: str) -> Any:
             except ValueError:
                 pass
         if number is None:
-            raise ConfigError(f"expected float, got {value!r}", key)
+            raise ConfigError(f"expected float, got {_show(value)}", key)
         # The one place every config float passes: no field means anything by NaN or inf
         # (NaN fails every range check silently; 1e400 parses as inf).
         if not math.isfinite(number):
-            raise _NotFiniteError(f"must be a finite number, got {value!r}", key)
+            raise _NotFiniteError(f"must be a finite number, got {_show(value)}", key)
         return number
     if isinstance(tp, type) and not isinstance(value, tp):
-        raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key)
+        raise ConfigError(f"expected {_type_name(tp)}, got {_show(value)}", key)
     return value
 
 
@@ -160,7 +174,7 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, tp):
             return value
         if not isinstance(value, dict):
-            raise ConfigError(f"expected a mapping for {tp.__name__}, got {value!r}", key)
+            raise ConfigError(f"expected a mapping for {tp.__name__}, got {_show(value)}", key)
         return from_dict(tp, value, _prefix=key)
     if origin is Literal:
         # YAML reads an unquoted `off` / `on` as false / true: take them as the option's name
@@ -168,7 +182,7 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool) and ("on" if value else "off") in get_args(tp):
             value = "on" if value else "off"
         if not any(value == a and type(value) is type(a) for a in get_args(tp)):
-            raise ConfigError(f"expected {_type_name(tp)}, got {value!r}", key)
+            raise ConfigError(f"expected {_type_name(tp)}, got {_show(value)}", key)
         return value
     if origin in (Union, types.UnionType):
         return _convert_union(value, tp, key)
@@ -176,7 +190,7 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
         return _convert_sequence(value, tp, key)
     if origin is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"expected a mapping, got {value!r}", key)
+            raise ConfigError(f"expected a mapping, got {_show(value)}", key)
         ktp, vtp = get_args(tp) or (Any, Any)
         return {_convert(k, ktp, key): _convert(v, vtp, f"{key}.{k}") for k, v in value.items()}
     return _convert_scalar(value, tp, key)
@@ -188,7 +202,7 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, _prefix: str = "") -> T
         raise TypeError(f"{cls!r} is not a dataclass type")
     data = {} if data is None else data
     if not isinstance(data, dict):
-        raise ConfigError(f"expected a mapping for {cls.__name__}, got {data!r}", _prefix or None)
+        raise ConfigError(f"expected a mapping for {cls.__name__}, got {_show(data)}", _prefix or None)
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     kwargs = {}
@@ -229,18 +243,89 @@ def _set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+MAX_YAML_DEPTH = 64
+"""Deepest nesting of collections a YAML document may have (a config nests 3-4 deep). The
+composer recurses once per level: ~3000 levels would end in a RecursionError."""
+MAX_YAML_VALUES = 100_000
+"""Most values a YAML document may hold once its aliases are expanded (a config holds a few
+hundred). Nine levels of nine aliases each (a "billion laughs") hold 10^9: anything that
+walks the data (a check, an error message, `to_dict`) would run for minutes and exhaust
+memory."""
+
+
 class StrictLoader(yaml.SafeLoader):
-    """PyYAML's safe loader that refuses a key given twice in one mapping.
+    """PyYAML's safe loader that refuses a key given twice in one mapping, and documents
+    nested deeper than `MAX_YAML_DEPTH` or holding more than `MAX_YAML_VALUES` values with
+    aliases expanded (or an alias inside the collection it names).
 
     Plain YAML keeps the last of two equal keys, so a second ``lr:`` further down a file
     would silently win. Before constructing a document this walks its node graph once
     (aliases visited once, so a recursive or exponential alias structure costs linear
-    work) and raises `ConfigError` naming the dotted key and both lines.
+    work) and raises `ConfigError` naming the dotted key and both lines. Depth is bounded
+    while composing, before the composer's recursion can overflow.
     """
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        depth = getattr(self, "_depth", 0) + 1
+        if depth > MAX_YAML_DEPTH:
+            mark = self.peek_event().start_mark
+            raise ConfigError(f"nested more than {MAX_YAML_DEPTH} levels deep (at line "
+                              f"{mark.line + 1}, column {mark.column + 1}); a config is not")
+        self._depth = depth
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._depth = depth - 1
 
     def construct_document(self, node: yaml.Node) -> Any:
         _refuse_duplicate_keys(node)
+        _refuse_alias_bombs(node)
         return super().construct_document(node)
+
+
+def _refuse_alias_bombs(root: yaml.Node) -> None:
+    """ConfigError when the document, aliases expanded, holds more than MAX_YAML_VALUES values,
+    or an alias sits inside the collection it refers to (a value that contains itself).
+
+    Expanded sizes are counted bottom-up over the node graph, each node once (an iterative
+    depth-first walk: linear in the document's text however its aliases multiply)."""
+    size: dict[int, int] = {}
+    on_path: set[int] = set()
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, children_done = stack.pop()
+        key = id(node)
+        if isinstance(node, yaml.SequenceNode):
+            children = list(node.value)
+        elif isinstance(node, yaml.MappingNode):
+            children = [n for pair in node.value for n in pair]
+        else:
+            size[key] = 1
+            continue
+        if children_done:
+            on_path.discard(key)
+            size[key] = total = 1 + sum(size[id(c)] for c in children)
+            if total > MAX_YAML_VALUES:
+                mark = node.start_mark
+                raise ConfigError(f"the YAML holds more than {MAX_YAML_VALUES} values once its "
+                                  f"aliases are expanded (the collection at line {mark.line + 1} "
+                                  "alone); a config holds a few hundred")
+            continue
+        if key in size:
+            continue
+        if key in on_path:
+            mark = node.start_mark
+            raise ConfigError(f"an alias refers to the collection it is inside (line "
+                              f"{mark.line + 1}); a config value cannot contain itself")
+        on_path.add(key)
+        stack.append((node, True))
+        for child in children:
+            if id(child) in on_path:
+                mark = child.start_mark
+                raise ConfigError(f"an alias refers to the collection it is inside (line "
+                                  f"{mark.line + 1}); a config value cannot contain itself")
+            if id(child) not in size:
+                stack.append((child, False))
 
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
@@ -301,6 +386,9 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | None) -> dict[s
             raise ConfigError(f"override {item!r} is not of the form key=value")
         key, raw = item.split("=", 1)
         key = key.strip()
+        if not key or any(not part for part in key.split(".")):
+            raise ConfigError(f"override {item!r} names no key; give KEY=VALUE, e.g. "
+                              "learner.lr=1e-4")
         try:
             value = parse_yaml(raw)
         except ConfigError as err:

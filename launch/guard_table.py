@@ -1,0 +1,107 @@
+"""The repairing guard's study table (issue 22's targets), from finished pool runs.
+
+    python launch/guard_table.py --baseline runs/zsc_restore/a0/pool_br_s{0,1,2} \\
+        --runs runs/zsc_restore/a1/trajedi_s{0,1,2} --runs runs/zsc_restore/a5/trajedi_s{0,1,2}
+
+Per run (each a run directory with a final checkpoint): every member's final greedy SP (the
+run's own final evaluation, TensorBoard `eval/sp/member<i>`), the population JSD at the end
+(`trajedi/jsd_mean`), and from the final checkpoint's learner states the repairing guard's
+restores and updates lost per member, its weight at the end, the member updates, and the share
+of the run's wall time spent in guard evaluations (`learner/guard_eval_s`). Then, per `--runs`
+group, the targets: every member's SP >= 0.9 x the baseline runs' mean member SP, and the
+mean JSD >= 2 x the baseline's. Prints markdown; reads only, trains nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from launch.cpu_study import final_scalar  # noqa: E402
+from pbt.checkpoint import latest_checkpoint, open_checkpoint  # noqa: E402
+
+
+def run_row(run: Path) -> dict[str, Any]:
+    """The figures of one finished run (see the module docstring)."""
+    ckpt = open_checkpoint(latest_checkpoint(run))
+    n = int(ckpt.config["population"]["n_members"])
+    row: dict[str, Any] = {"run": str(run), "alpha": float(ckpt.config["learner"]["trajedi"]["alpha"]),
+                           "mode": ckpt.config["learner"]["trajedi"]["guard"]["mode"],
+                           "elapsed_s": float(ckpt.meta.get("elapsed_s", float("nan"))),
+                           "sp": [], "restores": [], "lost": [], "weight": [], "updates": [],
+                           "eval_s": []}
+    for i in range(n):
+        row["sp"].append(final_scalar(run, f"eval/sp/member{i}"))
+        state = ckpt.load_state(f"learner_{i}")
+        row["updates"].append(int(state["num_updates"]))
+        g = state.get("restore_guard")
+        row["restores"].append(int(g["restores"]) if g else None)
+        row["lost"].append(int(g["updates_lost"]) if g else None)
+        row["weight"].append(final_scalar(run, f"trajedi/alpha_eff/member{i}"))
+        row["eval_s"].append(final_scalar(run, f"learner/guard_eval_s/member{i}"))
+    row["jsd"] = final_scalar(run, "trajedi/jsd_mean")
+    return row
+
+
+def _f(x: float | None, nd: int = 2) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def _ints(xs: list[int | None]) -> str:
+    return " / ".join("-" if x is None else str(x) for x in xs)
+
+
+def print_rows(rows: list[dict[str, Any]]) -> None:
+    print("| run | alpha | guard | members' greedy SP | JSD | restores | updates lost | member "
+          "updates | alpha_eff at end | guard eval share of wall time |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        evals = [e for e in r["eval_s"] if e is not None]
+        share = (sum(evals) / r["elapsed_s"]) if evals and r["elapsed_s"] > 0 else None
+        print(f"| {Path(r['run']).parent.name}/{Path(r['run']).name} | {r['alpha']:g} | {r['mode']} "
+              f"| {' / '.join(_f(s) for s in r['sp'])} | {_f(r['jsd'], 3)} | {_ints(r['restores'])} "
+              f"| {_ints(r['lost'])} | {_ints(r['updates'])} "
+              f"| {' / '.join(_f(w, 4) for w in r['weight'])} | {_f(share, 3)} |")
+
+
+def _mean(xs: list[float]) -> float | None:
+    return sum(xs) / len(xs) if xs else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", type=Path, nargs="+", required=True,
+                   help="the alpha-0 pool runs (same config and seeds)")
+    p.add_argument("--runs", type=Path, nargs="+", action="append", required=True,
+                   help="one group of guarded runs (repeat for each alpha)")
+    args = p.parse_args(argv)
+    base = [run_row(r) for r in args.baseline]
+    groups = [[run_row(r) for r in group] for group in args.runs]
+    print_rows(base + [r for g in groups for r in g])
+    base_sp = _mean([s for r in base for s in r["sp"] if s is not None])
+    base_jsd = _mean([r["jsd"] for r in base if r["jsd"] is not None])
+    print(f"\nbaseline: mean member SP {_f(base_sp)} (floor of the target 0.9 x = "
+          f"{_f(None if base_sp is None else 0.9 * base_sp)}), mean JSD {_f(base_jsd, 3)}")
+    for g in groups:
+        sps = [s for r in g for s in r["sp"] if s is not None]
+        jsd = _mean([r["jsd"] for r in g if r["jsd"] is not None])
+        restores = [sum(x for x in r["restores"] if x is not None) for r in g]
+        lost = [sum(x for x in r["lost"] if x is not None) for r in g]
+        sp_ok = base_sp is not None and bool(sps) and min(sps) >= 0.9 * base_sp
+        jsd_ok = base_jsd is not None and jsd is not None and jsd >= 2 * base_jsd
+        alpha = g[0]["alpha"] if g else float("nan")
+        print(f"alpha {alpha:g}: lowest member SP {_f(min(sps) if sps else None)} -> "
+              f"{'met' if sp_ok else 'NOT met'}; mean JSD {_f(jsd, 3)} = "
+              f"{_f(None if not (jsd and base_jsd) else jsd / base_jsd)}x the baseline -> "
+              f"{'met' if jsd_ok else 'NOT met'}; restores per run {restores}, updates lost per "
+              f"run {lost}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
