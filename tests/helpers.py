@@ -80,3 +80,23 @@ def write_run(logdir: Path, config: Mapping[str, Any],
         stage.save_state("store", store.state_dict())
         stage.commit(config=to_dict(cfg), meta={"env_steps": 100})
     return logdir
+
+
+def signal_in_first_rollout(monkeypatch, sig: int, times: int = 1) -> None:
+    """Send `sig` to this process `times` times while the first loop iteration's first
+    rollout worker plays (a Ctrl-C, SIGTERM or SIGHUP at the most awkward moment)."""
+    import os
+
+    from pbt.rollout import RolloutWorker
+
+    real = RolloutWorker.run
+    state = {"sent": False}
+
+    def run(self, *args, **kwargs):
+        if not state["sent"]:
+            state["sent"] = True
+            for _ in range(times):
+                os.kill(os.getpid(), sig)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(RolloutWorker, "run", run)

@@ -20,10 +20,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import signal_in_first_rollout
 
 from launch import hanabi_pool
 from pbt.checkpoint import CheckpointWriter, latest_checkpoint, open_checkpoint, resume_checkpoint
-from pbt.rollout import RolloutWorker
 
 REPO = Path(__file__).resolve().parent.parent
 SMOKE = REPO / "configs" / "smoke.yaml"
@@ -168,17 +168,7 @@ def test_a_resumed_run_keeps_its_run_id_and_prunes_its_own(run):
 
 
 def _signal_in_first_rollout(monkeypatch, sig: int, times: int = 1) -> None:
-    real = RolloutWorker.run
-    state = {"sent": False}
-
-    def run(self, *args, **kwargs):
-        if not state["sent"]:
-            state["sent"] = True
-            for _ in range(times):
-                os.kill(os.getpid(), sig)
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(RolloutWorker, "run", run)
+    signal_in_first_rollout(monkeypatch, sig, times)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import signal_in_first_rollout
 
 import pbt.checkpoint as ckpt_mod
 import pbt.runner
@@ -28,7 +29,6 @@ from pbt.checkpoint import (
     open_checkpoint,
     resume_checkpoint,
 )
-from pbt.rollout import RolloutWorker
 from pbt.runner import SerialRunner
 
 REPO = Path(__file__).resolve().parent.parent
@@ -155,17 +155,7 @@ def test_runner_takes_the_lock_before_reading_a_checkpoint(run):
 
 def _interrupt_in_first_rollout(monkeypatch, times: int = 1) -> None:
     """Ctrl-C `times` times while the first loop iteration's first worker plays."""
-    real = RolloutWorker.run
-    state = {"sent": False}
-
-    def run(self, *args, **kwargs):
-        if not state["sent"]:
-            state["sent"] = True
-            for _ in range(times):
-                os.kill(os.getpid(), signal.SIGINT)
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(RolloutWorker, "run", run)
+    signal_in_first_rollout(monkeypatch, signal.SIGINT, times)
 
 
 def test_ctrl_c_before_any_checkpoint_writes_one_that_resumes(tmp_path, monkeypatch, capsys):
