@@ -592,13 +592,10 @@ class R2D2Learner:
             at += k
         return out
 
-    def _td_terms(self, seqs: _Seqs, q: torch.Tensor, q_tgt: torch.Tensor | None = None
+    def _td_terms(self, seqs: _Seqs, q: torch.Tensor, q_tgt: torch.Tensor
                   ) -> tuple[torch.Tensor, dict[str, Any]]:
         """The TD loss of `seqs` from the online q [T, K, A] and the target network's q_tgt
-        (computed here when not given)."""
-        if q_tgt is None:
-            with torch.no_grad():
-                q_tgt, _, _ = self.target(seqs.obs, seqs.legal)
+        [T, K, A] (both from `_joint_forward`)."""
         boot = double_q_bootstrap(q, q_tgt)
         target = n_step_targets(seqs.reward, boot, seqs.length, self.cfg.discount, self.cfg.n_step)
         q_taken = q.gather(-1, seqs.action[..., None]).squeeze(-1)  # [T, K]

@@ -77,7 +77,7 @@ import numpy as np
 import torch
 
 from pbt.base import layout
-from pbt.base.config import config_diff, to_dict
+from pbt.base.config import config_diff, first_line, to_dict
 
 FORMAT = "trajedi-hanabi-checkpoint"
 FORMAT_VERSION = 1
@@ -778,7 +778,7 @@ class CheckpointReader:
         try:
             raw = torch.load(path, map_location=map_location, weights_only=True)
         except Exception as err:  # torch raises UnpicklingError / RuntimeError variants
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            first = first_line(err)
             raise CheckpointError(
                 f"checkpoint {self.path}: file {entry['path']!r} cannot be loaded safely with "
                 f"torch.load(weights_only=True): {type(err).__name__}: {first}. The file holds "

@@ -65,7 +65,7 @@ import torch
 
 from envs.hanabi import _rank_counts
 from pbt.base import layout
-from pbt.base.config import ConfigError
+from pbt.base.config import ConfigError, first_line
 from pbt.base.core import STEP_SPECS
 from pbt.checkpoint import CheckpointError, CheckpointReader, RunDirInUse, run_dir_holder
 from pbt.pool_config import PoolConfig
@@ -588,7 +588,7 @@ def _npz_members(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
                 out[info.filename.removesuffix(".npy")] = (tuple(shape), dtype)
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as err:
         raise CheckpointError(f"{path}: not a readable replay state file ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else ''})") from None
+                              f"{first_line(err)})") from None
     return out
 
 
@@ -640,12 +640,7 @@ def check_resume_state(reader: CheckpointReader, cfg: PoolConfig, states: dict) 
     except (KeyError, TypeError, ValueError, AttributeError) as err:
         raise CheckpointError(f"checkpoint {reader.path}: {layout.COORDINATOR_STATE}.pt is not "
                               f"this run's coordinator state ({type(err).__name__}: "
-                              f"{_first_line(err)}); the file is corrupted or was tampered with") from None
+                              f"{first_line(err, 160)}); the file is corrupted or was tampered with") from None
     if reader.meta.get("replay_saved"):
         for p in cfg.population.policy_ids:
             check_replay_file(reader.file(layout.replay_file(p)), cfg)
-
-
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return (text.splitlines()[0][:160] if text else type(err).__name__)

@@ -40,6 +40,7 @@ import torch
 from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 
 from pbt.base import layout
+from pbt.base.config import first_line
 from pbt.base.core import Batch, EpisodeBatch, Match, RolloutStats, Snapshot, policy_name, route
 from pbt.builder import EnvDims, PolicyBuffers, SampleKey, make_buffers, make_learner, make_worker
 from pbt.evaluation import evaluation_report
@@ -310,7 +311,7 @@ class RayRunner(RunnerBase):
                     ray.init(address=address, **kwargs)
                 except (ConnectionError, ValueError) as err:  # no cluster there, or a bad address
                     self.release()
-                    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    first = first_line(err)
                     raise PlacementError(f"ray address {address!r}: cannot join a Ray cluster there "
                                          f"({first})") from None
             else:
@@ -328,7 +329,7 @@ class RayRunner(RunnerBase):
                         ray.init(address="local", _node_ip_address="127.0.0.1", **kwargs)
                 except Exception as err:  # noqa: BLE001 - a start timeout, a port in use, ...
                     self.abandon()  # nothing of this run is left behind: run it again as is
-                    first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                    first = first_line(err)
                     raise PlacementError(f"local Ray did not start ({type(err).__name__}: "
                                          f"{first[:200]})") from None
             self._started_ray = True
@@ -492,11 +493,7 @@ class RayRunner(RunnerBase):
         elif call.role == "learner":
             trained: TrainResult = result
             self.coord.settle(call.index, call.asked, trained.num_updates, trained.sampled)
-            if trained.published is not None:
-                self.coord.record_publish(call.index, trained.published)
-            self.metrics.on_update(call.index, trained.extras)
-            for event in trained.events:  # the repairing guard's restores
-                self.log(f"{policy_name(call.index, self.n)}: {event}")
+            self.record_trained(call.index, trained)
         elif call.role == "eval":
             self.on_eval(*result)
 

@@ -34,7 +34,7 @@ from envs.factory import GAMES, EnvConfig, game_config_from_dict, game_name, mak
 from pbt import analysis
 from pbt import partners as hle_partners
 from pbt.base import layout
-from pbt.base.config import ConfigError, from_dict, to_dict
+from pbt.base.config import ConfigError, first_line, from_dict, to_dict
 from pbt.base.core import br_id, policy_name
 from pbt.checkpoint import CheckpointError, latest_checkpoint, open_checkpoint
 from pbt.evaluation import PairResult, play_pairs
@@ -176,7 +176,7 @@ def load_run(path: str | Path, agents: str) -> tuple[Path, EnvConfig, list[Agent
         try:
             net.load_state_dict(state["net"])
         except (RuntimeError, KeyError, TypeError) as err:
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            first = first_line(err)
             raise EvaluateError(f"{ckpt}: {name}.pt weights do not fit its net_meta ({first})") from None
         role = "br" if (train_br and pid == br_id(n_members)) else "member"
         out.append(Agent(policy_name(pid, n_members), "", ckpt, pid, role, net_cfg,

@@ -34,7 +34,7 @@ import torch
 import yaml
 
 from pbt.base import layout
-from pbt.base.config import to_dict
+from pbt.base.config import first_line, to_dict
 from pbt.base.core import Actor, Learner, Snapshot, policy_name, route
 from pbt.builder import (
     EnvDims,
@@ -336,6 +336,16 @@ class RunnerBase(abc.ABC):
             return self.last_checkpoint
         return self.checkpoint(final)
 
+    def record_trained(self, policy_id: int, result: TrainResult) -> None:
+        """What both runtimes do with a learner's `TrainResult` once its updates are counted:
+        its publish to the coordinator, its scalars to the metrics, its events (the repairing
+        guard's restores) to the log."""
+        if result.published is not None:
+            self.coord.record_publish(policy_id, result.published)
+        self.metrics.on_update(policy_id, result.extras)
+        for event in result.events:
+            self.log(f"{policy_name(policy_id, self.n)}: {event}")
+
     def checkpoint_on_interrupt(self, stop: StopOnInterrupt) -> None:
         """The loop stopped on a stop signal, between iterations: write a checkpoint (a
         further signal is handled by `stop`), then raise `Interrupted` for the caller."""
@@ -374,9 +384,8 @@ class RunnerBase(abc.ABC):
             self.coord.load_state_dict(state(layout.COORDINATOR_STATE))
             self.load_components(learners, buffers, store)
         except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as err:
-            first = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
             raise CheckpointError(f"checkpoint {path}: its states do not fit this run's components "
-                                  f"({type(err).__name__}: {first}); the checkpoint is corrupted "
+                                  f"({type(err).__name__}: {first_line(err)}); the checkpoint is corrupted "
                                   f"or was tampered with{resume_hint(path)}") from None
         # warm-up restarts from what the buffers hold (nothing when the replay was not saved)
         self.coord.set_stored(self.buffer_counts())
@@ -540,11 +549,7 @@ class SerialRunner(RunnerBase):
         """One update of `policy_id`, reported to the coordinator and the metrics."""
         result = self.trainers[policy_id].train(1)
         self.coord.record_update(policy_id, result.num_updates, result.sampled)
-        self.metrics.on_update(policy_id, result.extras)
-        if result.published is not None:
-            self.coord.record_publish(policy_id, result.published)
-        for event in result.events:  # the repairing guard's restores
-            self.log(f"{policy_name(policy_id, self.n)}: {event}")
+        self.record_trained(policy_id, result)
         return result
 
     def run(self) -> RunSummary:

@@ -17,6 +17,8 @@ from typing import Any, Callable, Iterator, Literal, Mapping
 
 import numpy as np
 
+from pbt.base.config import first_line
+
 
 class TBWriteError(RuntimeError):
     """The events could not be written (a full disk, the directory gone): one line naming the
@@ -56,7 +58,7 @@ class TBLogger:
             yield
         except (OSError, RuntimeError) as err:  # the async writer re-raises its thread's error
             reason = os.strerror(err.errno) if isinstance(err, OSError) and err.errno else (
-                str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__)
+                first_line(err))
             self.failed = reason
             message = f"TensorBoard events could not be written to {self.logdir}: {reason}"
             if self.on_error == "raise":
@@ -113,7 +115,7 @@ class TBLogger:
             self._writer.flush()
             self._writer.close()
         except (OSError, RuntimeError) as err:  # on the way out: said, never raised
-            self.failed = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            self.failed = first_line(err)
             self._warn(f"warning: the last TensorBoard events could not be written to "
                        f"{self.logdir}: {self.failed}")
 

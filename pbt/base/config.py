@@ -66,6 +66,13 @@ _SHORT.maxstring = _SHORT.maxother = 80
 _SHORT.maxlevel, _SHORT.maxlist, _SHORT.maxdict, _SHORT.maxlong = 3, 8, 8, 40
 
 
+def first_line(err: BaseException, limit: int = 200) -> str:
+    """The first line of an exception's message (cut to `limit` characters), or its type's name
+    when it says nothing: what a one-line error quotes of an error it wraps."""
+    text = str(err).strip()
+    return text.splitlines()[0][:limit] if text else type(err).__name__
+
+
 def _show(value: Any) -> str:
     """`repr(value)` cut short: an error message stays one short line whatever a value holds."""
     text = _SHORT.repr(value)
