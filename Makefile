@@ -4,6 +4,9 @@
 PYTHON ?= python3
 VENV ?= .venv
 CONFIG ?= configs/local.yaml
+# pytest-xdist workers for `make test` (2: the 2-core machines the suite's budget is for;
+# TEST_WORKERS=0 runs it in this process). tests/conftest.py keeps the Ray tests on one worker.
+TEST_WORKERS ?= 2
 # hanabi-learning-environment 0.0.4 builds with CMake; CMake 4 refuses its
 # old cmake_minimum_required without this.
 export CMAKE_POLICY_VERSION_MINIMUM := 3.5
@@ -22,8 +25,8 @@ run: install
 	$(VENV)/bin/python launch/hanabi_pool.py --config $(CONFIG)
 
 test: install
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS)
 
 # The slow learning tests too (not part of CI's budget).
 test-all: install
-	$(VENV)/bin/python -m pytest -m ""
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) -m ""

@@ -38,8 +38,10 @@ it learns from, and a reference read off that replay freezes. Mode 'restore' (`R
 repairs instead, in the manner of PBT's exploit step: it holds the member to a floor that does
 not drift (a fixed score, or the best of fresh greedy evaluations, never the replay), and a
 member below it for `patience` checks gets its last snapshot that met the floor back, with a
-smaller alpha. The learner keeps that snapshot; the trainer (pbt/trainer.py) plays the
-evaluations. The rule and its cost: docs/design.md §11.
+smaller alpha. After the member (re)arms its weight is ramped in over `ramp_updates`, and the
+run's end makes one final check (no patience), so a run never ends on unchecked weights. The
+learner keeps that snapshot; the trainer (pbt/trainer.py) plays the evaluations. The rule and
+its cost: docs/design.md §11.
 
 One `RewardGuard` guards one member (the R2D2 learner: shape ()) or an array of independent
 members at once (the tabular toys: shape [G, n]); every operation is element-wise. No torch,
@@ -120,6 +122,13 @@ class TrajediGuardConfig:
     alpha_cut: float = 0.5
     """'restore': factor on the member's alpha at each restore, in (0, 1] (after k restores the
     weight is alpha x alpha_cut^k). Our choice (not tuned)."""
+    ramp_updates: int = 200
+    """'restore': updates over which the weight rises linearly from 0 to alpha x alpha_cut^k
+    after the member (re)arms (its first check that meets the floor, and each restore), an
+    int >= 0; 0: the weight jumps to its full value at once (the first version of this mode).
+    Our choice (not tuned): 200 = 4 checks at the default `check_every`, so the guard sees the
+    member, and keeps snapshots, at 1/4, 1/2 and 3/4 of the weight before the full one (a jump
+    from 0 to alpha 5 broke a member within ~40 updates; RESULTS.md, "The repairing guard")."""
 
     def __post_init__(self) -> None:
         if self.mode == "restore":
@@ -133,6 +142,9 @@ class TrajediGuardConfig:
         check(self.patience >= 1, "patience", f"must be >= 1, got {self.patience}")
         check(math.isfinite(self.alpha_cut) and 0.0 < self.alpha_cut <= 1.0, "alpha_cut",
               f"must be in (0, 1], got {self.alpha_cut}")
+        check(isinstance(self.ramp_updates, int) and not isinstance(self.ramp_updates, bool)
+              and self.ramp_updates >= 0, "ramp_updates",
+              f"must be an int >= 0, got {self.ramp_updates!r}")
         check(math.isfinite(self.tolerance) and 0.0 <= self.tolerance < 1.0, "tolerance",
               f"must be in [0, 1), got {self.tolerance}")
         check(math.isfinite(self.lr) and self.lr > 0.0, "lr", f"must be finite and > 0, got {self.lr}")
@@ -241,14 +253,15 @@ class RestoreDecision:
     """The evaluated weights met the floor: keep them (weights, target, optimiser) as the
     member's last good snapshot."""
     restore: bool
-    """The member has been below the floor for `patience` checks: load its last good snapshot."""
+    """The member has been below the floor for `patience` checks (or at the final check, once):
+    load its last good snapshot."""
     floor: float
     """The floor this check was held to (NaN at the first check of floor 'best_eval')."""
     estimate: float
     """The greedy evaluation just made."""
     weight: float
-    """The TrajeDi weight from now on: alpha x alpha_cut^restores once the member has met the
-    floor, 0 before."""
+    """The TrajeDi weight of the next update (`RestoreGuard.weight_at`): 0 before the member
+    has met the floor, then rising over `ramp_updates` to alpha x alpha_cut^restores."""
     restores: int
     """Restores so far (this one included)."""
     updates_lost: int
@@ -266,13 +279,19 @@ class RestoreGuard:
     Per check, with E the evaluation and F the floor (fixed, or (1 - tolerance) x the best E so
     far, taken before this E):
 
-        E >= F:  below <- 0, armed <- True, keep these weights as the last good (at update u)
-        E <  F:  below <- below + 1; if armed and below >= patience: restore the last good,
-                 restores += 1, alpha <- alpha x alpha_cut, below <- 0,
+        E >= F:  below <- 0, keep these weights as the last good (at update u);
+                 if not armed: armed <- True, the ramp starts at u
+        E <  F:  below <- below + 1; if armed and (below >= patience or this is the final
+                 check): restore the last good, restores += 1, alpha <- alpha x alpha_cut,
+                 below <- 0, the ramp starts again at u,
                  updates lost += u - max(u_good, u_last_restore)   (each update counted once)
 
-    The TrajeDi weight is 0 until the member first meets the floor (there is nothing to restore
-    before that), then alpha x alpha_cut^restores.
+    The TrajeDi weight of update v (`weight_at`) is 0 until the member first meets the floor
+    (there is nothing to restore before that); then, with u0 the update the ramp started at
+    and R = `ramp_updates`, alpha x alpha_cut^restores x min(1, (v - u0) / R) (R = 0: no ramp).
+
+    The final check (`final_due`, `check(..., final=True)`) is made once when the run's budget
+    ends, so a run never ends on weights the guard has not seen.
     """
 
     def __init__(self, cfg: TrajediGuardConfig, alpha: float):
@@ -288,14 +307,25 @@ class RestoreGuard:
         self.updates_lost = 0
         self.good_update = -1
         self.last_restore = -1
+        self.ramp_from = -1  # the update the weight's ramp started at (arming or the last restore)
+        self.last_check = -1  # the update of the last check
         self.best = math.nan
         self.last_eval = math.nan
         self.last_floor = math.nan
 
     @property
     def weight(self) -> float:
-        """The TrajeDi weight now."""
+        """The full TrajeDi weight the ramp rises to: alpha x alpha_cut^restores once armed, 0
+        before."""
         return self.alpha * self.cfg.alpha_cut ** self.restores if self.armed else 0.0
+
+    def weight_at(self, update: int) -> float:
+        """The TrajeDi weight of update `update` (the one that brings the update count to
+        `update`): `weight` x min(1, (update - ramp start) / ramp_updates)."""
+        full, ramp = self.weight, self.cfg.ramp_updates
+        if ramp == 0 or full == 0.0:
+            return full
+        return full * min(1.0, max(int(update) - self.ramp_from, 0) / ramp)
 
     def floor(self) -> float:
         """The floor the next evaluation is held to (NaN: none yet, the first 'best_eval' check)."""
@@ -307,46 +337,66 @@ class RestoreGuard:
         """A check is due after update `num_updates`."""
         return num_updates > 0 and num_updates % self.cfg.check_every == 0
 
-    def check(self, estimate: float, num_updates: int) -> RestoreDecision:
-        """Fold in the greedy evaluation `estimate` of the weights after update `num_updates`."""
+    def final_due(self, num_updates: int) -> bool:
+        """The final check, when the run ends after update `num_updates`, has work to do: the
+        weights were not checked at this update, or they were, fell below the floor while armed
+        and were not restored (patience). A check at this update that met the floor, restored,
+        or found nothing to restore (not armed) has already seen these very weights."""
+        if self.last_check != int(num_updates):
+            return True
+        return self.armed and self.below > 0
+
+    def check(self, estimate: float, num_updates: int, final: bool = False) -> RestoreDecision:
+        """Fold in the greedy evaluation `estimate` of the weights after update `num_updates`.
+        `final`: the run ends after this check, so an armed member below the floor is restored
+        at once (patience does not apply: no later check could catch it)."""
         x = float(estimate)
         if not math.isfinite(x):
             raise ValueError(f"RestoreGuard.check: the evaluation must be finite, got {x}")
+        u = int(num_updates)
         floor = self.floor()
         met = not x < floor  # a NaN floor (nothing evaluated yet) is met
         self.checks += 1
+        self.last_check = u
         self.last_eval, self.last_floor = x, floor
         self.best = x if math.isnan(self.best) else max(self.best, x)
         restore, lost = False, 0
         if met:
-            self.below, self.armed, self.good_update = 0, True, int(num_updates)
+            if not self.armed:
+                self.ramp_from = u
+            self.below, self.armed, self.good_update = 0, True, u
         else:
             self.below += 1
-            if self.armed and self.below >= self.cfg.patience:
+            if self.armed and (self.below >= self.cfg.patience or final):
                 # updates done since the kept snapshot or, after an earlier restore to it, since
                 # that restore (the ones before were undone and counted then)
                 restore = True
-                lost = int(num_updates) - max(self.good_update, self.last_restore)
-                self.last_restore = int(num_updates)
+                lost = u - max(self.good_update, self.last_restore)
+                self.last_restore = self.ramp_from = u
                 self.restores += 1
                 self.updates_lost += lost
                 self.below = 0
         return RestoreDecision(keep=met, restore=restore, floor=floor, estimate=x,
-                               weight=self.weight, restores=self.restores,
+                               weight=self.weight_at(u + 1), restores=self.restores,
                                updates_lost=self.updates_lost, lost=lost)
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything `check` and `weight` depend on, as plain Python numbers."""
+        """Everything `check` and `weight_at` depend on, as plain Python numbers."""
         return {"checks": self.checks, "armed": self.armed, "below": self.below,
                 "restores": self.restores, "updates_lost": self.updates_lost,
-                "good_update": self.good_update, "last_restore": self.last_restore, "best": self.best, "last_eval": self.last_eval,
-                "last_floor": self.last_floor}
+                "good_update": self.good_update, "last_restore": self.last_restore,
+                "ramp_from": self.ramp_from, "last_check": self.last_check, "best": self.best,
+                "last_eval": self.last_eval, "last_floor": self.last_floor}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore `state_dict()`'s output."""
+        """Restore `state_dict()`'s output. A state saved before the ramp and the final check
+        existed has no "ramp_from" / "last_check": its ramp counts as started before update 0
+        (done after `ramp_updates`), and its last check as unknown (the final check evaluates)."""
         self.checks, self.below = int(state["checks"]), int(state["below"])
         self.armed = bool(state["armed"])
         self.restores, self.updates_lost = int(state["restores"]), int(state["updates_lost"])
         self.good_update, self.last_restore = int(state["good_update"]), int(state["last_restore"])
+        self.ramp_from = int(state.get("ramp_from", -1))
+        self.last_check = int(state.get("last_check", -1))
         self.best, self.last_eval = float(state["best"]), float(state["last_eval"])
         self.last_floor = float(state["last_floor"])

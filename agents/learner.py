@@ -41,16 +41,19 @@ from __future__ import annotations
 
 import copy
 import warnings
-from dataclasses import dataclass, field
-from typing import Any, Literal, Sequence
+from dataclasses import dataclass
+from typing import Any, Sequence
 
 import numpy as np
 import torch
 
-from agents.guard import RestoreGuard, RewardGuard, TrajediGuardConfig
+# the configs live in agents/config.py (torch-free); callers import them from here too
+from agents.config import LearnerConfig as LearnerConfig
+from agents.config import TrajediConfig as TrajediConfig
+from agents.guard import RestoreGuard, RewardGuard
 from agents.losses import aux_loss, double_q_bootstrap, n_step_targets, sequence_priorities, td_loss
 from agents.r2d2 import NetworkConfig, RecurrentQNet, StackedQNets, network_meta, policy_log_probs
-from pbt.base.config import check, to_dict
+from pbt.base.config import to_dict
 from pbt.base.core import STEP_SPECS, Batch, Snapshot
 
 # Batches that arrive through Ray are read-only views into its object store; the learner
@@ -65,112 +68,6 @@ so the joint pass never adds arithmetic. Measured (benchmarks/profile_update.py)
 512-unit Hanabi network 97 % of the update is matmul/LSTM kernels, so any padding costs more
 than the saved call; at the signalling game's size both batches almost always have the game's
 full length, so they join anyway."""
-
-
-@dataclass
-class TrajediConfig:
-    """The TrajeDi diversity term of a member's loss (pbt/base/trajedi.py, docs/design.md §2-§8)."""
-
-    alpha: float = 0.0
-    """Weight of the TrajeDi surrogate in the loss (eq. 7's alpha); 0 turns the term off."""
-    gamma: float = 0.5
-    """Action discount of the local action kernel (eq. 4, exponent gamma^|t - t'|), in [0, 1];
-    1 = whole-trajectory JSD, 0 = per-action JSD. Our choice (the paper gives no Hanabi value)."""
-    estimator: Literal["tangent", "exact"] = "tangent"
-    """'tangent': the paper's eq. 6 (docs/design.md §4); 'exact': the exact gradient of eq. 5
-    from the member's own games (docs/design.md §6)."""
-    include_score_term: bool = False
-    """'tangent' only. False = eq. 6 as printed (the default of every shipped config). Eq. 6
-    drops a term that is zero for equal-length games or gamma = 1, but not when lengths vary
-    and gamma < 1 (Hanabi); True keeps it, unbiased for the tangent bound's gradient
-    (docs/design.md §5)."""
-    is_level: Literal["trajectory", "local"] = "local"
-    """Off-policy importance weights: 'trajectory' = pi_i(tau) / mu(tau); 'local' = the
-    gamma-kernel version rho_t (docs/design.md §7). Our choice."""
-    is_clip: float | None = 1.0
-    """Truncation bound of the importance weights (null: no truncation, unbiased but wild);
-    1.0 follows V-trace's rho-bar (Espeholt et al. 2018)."""
-    monitor: bool = False
-    """Compute and log the JSD estimate even when alpha = 0 (costs the other members'
-    forward passes): lets unregularised baseline pools report their diversity too."""
-    guard: TrajediGuardConfig = field(default_factory=TrajediGuardConfig)
-    """Reward guard on the weight (agents/guard.py): alpha_eff = alpha / (1 + lambda_i) keeps
-    member i's return J_i >= (1 - tolerance) J_ref; off by default (the weight is alpha)."""
-
-    def __post_init__(self) -> None:
-        check(self.alpha >= 0.0, "alpha", f"must be >= 0, got {self.alpha}")
-        check(0.0 <= self.gamma <= 1.0, "gamma", f"must be in [0, 1], got {self.gamma}")
-        check(not self.include_score_term or self.estimator == "tangent", "include_score_term",
-              f"applies only to estimator 'tangent' (the exact estimator drops nothing), got "
-              f"estimator {self.estimator!r}")
-        check(self.is_clip is None or self.is_clip > 0.0, "is_clip",
-              f"must be > 0 or null, got {self.is_clip}")
-        check(self.guard.mode == "off" or self.alpha > 0.0, "guard.mode",
-              f"{self.guard.mode!r} guards the TrajeDi weight, which is off (alpha = 0); "
-              "set alpha > 0 or guard.mode: off")
-
-
-@dataclass
-class LearnerConfig:
-    """Optimisation settings of one R2D2 learner."""
-
-    lr: float = 6.25e-5
-    """Adam learning rate (SAD, Hu & Foerster 2020; Other-Play, Hu et al. 2020: 6.25e-5)."""
-    adam_eps: float = 1.5e-5
-    """Adam epsilon (SAD / Other-Play: 1.5e-5)."""
-    discount: float = 0.999
-    """Reward discount per move, in [0, 1] (SAD / Other-Play: 0.999)."""
-    n_step: int = 3
-    """Steps of the n-step TD target (SAD / Other-Play: 3)."""
-    target_sync: int = 2500
-    """Updates between copies of the online network into the target network
-    (R2D2, Kapturowski et al. 2019: 2500)."""
-    batch_size: int = 128
-    """Episodes per sampled batch, SP and XP each (SAD / Other-Play: 128). The learner takes
-    whatever batch it is given; the runner samples this many."""
-    max_grad_norm: float = 5.0
-    """Gradient clipping by global L2 norm (SAD / Other-Play: 5)."""
-    priority_eta: float = 0.9
-    """Sequence priority eta * max_t |td| + (1 - eta) * mean_t |td| (R2D2: 0.9)."""
-    aux_weight: float = 0.25
-    """Weight of the aux card-class cross-entropy in the loss (0 = off). Our choice."""
-    temperature: float = 1.0
-    """Temperature of the softmax head pi = softmax(Q / temperature) over legal moves, used by
-    TrajeDi (dimensionless, > 0). Our choice."""
-    trajedi: TrajediConfig = field(default_factory=TrajediConfig)
-    """The TrajeDi diversity term."""
-    member_eval: Literal["loop", "stacked"] = "loop"
-    """How the other members' snapshots are evaluated for TrajeDi: 'loop' = one cuDNN/oneDNN
-    LSTM pass per member; 'stacked' = all members in one pass with stacked weights (LSTM
-    unrolled by hand). Outputs agree; pick the faster on your hardware (benchmarks/bench_learner.py)."""
-    device: str = "cpu"
-    """Torch device of the networks ('cpu', 'cuda', 'cuda:1', ...)."""
-    seed: int = 0
-    """Seed of the network initialisation, mixed with the policy id (and of the learner's
-    generator, which the update does not draw from today: it is deterministic)."""
-
-    def __post_init__(self) -> None:
-        check(self.lr > 0.0, "lr", f"must be > 0, got {self.lr}")
-        check(self.adam_eps > 0.0, "adam_eps", f"must be > 0, got {self.adam_eps}")
-        check(0.0 <= self.discount <= 1.0, "discount", f"must be in [0, 1], got {self.discount}")
-        check(self.n_step >= 1, "n_step", f"must be >= 1, got {self.n_step}")
-        check(self.target_sync >= 1, "target_sync", f"must be >= 1, got {self.target_sync}")
-        check(self.batch_size >= 1, "batch_size", f"must be >= 1, got {self.batch_size}")
-        check(self.max_grad_norm > 0.0, "max_grad_norm", f"must be > 0, got {self.max_grad_norm}")
-        check(0.0 <= self.priority_eta <= 1.0, "priority_eta",
-              f"must be in [0, 1], got {self.priority_eta}")
-        check(self.aux_weight >= 0.0, "aux_weight", f"must be >= 0, got {self.aux_weight}")
-        check(self.temperature > 0.0, "temperature", f"must be > 0, got {self.temperature}")
-        check(self.seed >= 0, "seed", f"must be >= 0, got {self.seed}")
-        # parsed the way the learner will (torch.device), so 'gpu0' or 'cuda:x' fail here, not
-        # in the learner's constructor; whether this machine has the device is checked before
-        # a run starts (pbt.preflight.check_devices), not here: a config may be for another host
-        try:
-            kind = torch.device(self.device).type
-        except (RuntimeError, TypeError, ValueError):
-            kind = None
-        check(kind in ("cpu", "cuda"), "device",
-              f"must be 'cpu' or 'cuda[:k]' (a torch device string), got {self.device!r}")
 
 
 @dataclass
@@ -373,16 +270,21 @@ class R2D2Learner:
         """The repairing guard wants a greedy evaluation of the weights now (mode 'restore')."""
         return self.restorer is not None and self.restorer.due(self.num_updates)
 
-    def guard_check(self, estimate: float) -> dict[str, float]:
+    def guard_final_due(self) -> bool:
+        """The repairing guard's final check at the end of the run has work to do (mode
+        'restore'; `RestoreGuard.final_due`)."""
+        return self.restorer is not None and self.restorer.final_due(self.num_updates)
+
+    def guard_check(self, estimate: float, final: bool = False) -> dict[str, float]:
         """Hand the repairing guard the greedy evaluation `estimate` of the current weights and
         act on its decision: weights that meet the floor become the last good snapshot (online
         and target network and optimiser state, copied to the CPU); a restore loads that
         snapshot back. `num_updates` is not rewound, so the next snapshot published is a new
-        version (docs/design.md §11). Returns the guard's scalars plus "restored" (1.0 / 0.0)
-        and "updates_lost_now"."""
+        version (docs/design.md §11). `final`: the run's last check (no patience). Returns the
+        guard's scalars plus "restored" (1.0 / 0.0) and "updates_lost_now"."""
         if self.restorer is None:
             raise ValueError("guard_check: this learner's guard mode is not 'restore'")
-        d = self.restorer.check(estimate, self.num_updates)
+        d = self.restorer.check(estimate, self.num_updates, final)
         if d.keep:
             cpu = lambda sd: {k: v.detach().to("cpu", copy=True) for k, v in sd.items()}  # noqa: E731
             self._good = {"net": cpu(self.net.state_dict()), "target": cpu(self.target.state_dict()),
@@ -396,12 +298,15 @@ class R2D2Learner:
                 "updates_lost_now": float(d.lost)}
 
     def _restore_scalars(self) -> dict[str, float]:
-        """The repairing guard's state for the logger (TensorBoard: trajedi/alpha_eff,
-        trajedi/guard_estimate = the last evaluation, trajedi/guard_reference = its floor,
-        learner/guard_restores, learner/guard_updates_lost)."""
+        """The repairing guard's state for the logger (TensorBoard: trajedi/alpha_eff = the
+        weight of the update in progress or the next one, ramp included, learner/guard_alpha =
+        the full weight the ramp rises to, trajedi/guard_estimate = the last evaluation,
+        trajedi/guard_reference = its floor, learner/guard_restores, learner/guard_updates_lost)."""
         r = self.restorer
         assert r is not None
-        return {"alpha_eff": r.weight, "guard_estimate": r.last_eval,
+        # num_updates is counted after the loss, so the update in progress is num_updates + 1
+        return {"alpha_eff": r.weight_at(self.num_updates + 1), "guard_alpha": r.weight,
+                "guard_estimate": r.last_eval,
                 "guard_reference": r.last_floor, "guard_restores": float(r.restores),
                 "guard_updates_lost": float(r.updates_lost)}
 
@@ -420,7 +325,7 @@ class R2D2Learner:
         """
         if self.restorer is not None:
             out.update(self._restore_scalars())
-            return self.restorer.weight
+            return out["alpha_eff"]
         if self.guard is None:
             return self.cfg.trajedi.alpha
         g = self.guard.update(sp_return(sp_batch))

@@ -29,14 +29,16 @@ Acting (a rollout worker, per batch of games and both seats)::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Literal, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
-from pbt.base.config import check, from_dict
+# the configs live in agents/config.py (torch-free); callers import them from here too
+from agents.config import ExplorationConfig as ExplorationConfig
+from agents.config import NetworkConfig as NetworkConfig
+from pbt.base.config import from_dict
 from pbt.base.core import Snapshot
 
 ILLEGAL_Q = -1e9
@@ -48,30 +50,6 @@ AUX_CLASSES = 3
 
 State = tuple[torch.Tensor, torch.Tensor]
 """LSTM state (h, c), each [lstm_layers, B, lstm_hidden]."""
-
-
-@dataclass
-class NetworkConfig:
-    """Sizes of the recurrent Q-network (defaults: the SAD / Other-Play Hanabi scale)."""
-
-    ff_hidden: int = 512
-    """Units of each feed-forward layer before the LSTM (SAD / Other-Play: 512)."""
-    ff_layers: int = 1
-    """Number of feed-forward layers (ReLU) before the LSTM (SAD / Other-Play: 1)."""
-    lstm_hidden: int = 512
-    """Units of each LSTM layer (SAD / Other-Play: 512)."""
-    lstm_layers: int = 2
-    """Number of stacked LSTM layers (SAD / Other-Play: 2)."""
-    dueling: bool = True
-    """Dueling head: Q = V + A - mean over legal moves of A. False: Q = A."""
-    aux: bool = True
-    """Aux head on: predicts each own card's class (playable / discardable / other)."""
-
-    def __post_init__(self) -> None:
-        check(self.ff_hidden >= 1, "ff_hidden", f"must be >= 1, got {self.ff_hidden}")
-        check(self.ff_layers >= 1, "ff_layers", f"must be >= 1, got {self.ff_layers}")
-        check(self.lstm_hidden >= 1, "lstm_hidden", f"must be >= 1, got {self.lstm_hidden}")
-        check(self.lstm_layers >= 1, "lstm_layers", f"must be >= 1, got {self.lstm_layers}")
 
 
 def _check_shape(name: str, x: torch.Tensor, shape: Sequence[int | None]) -> None:
@@ -259,30 +237,6 @@ def network_from_snapshot(snapshot: Snapshot, device: str | torch.device = "cpu"
 
 # --------------------------------------------------------------------------
 # Acting.
-
-
-@dataclass
-class ExplorationConfig:
-    """How a rollout worker turns Q-values into moves."""
-
-    mode: Literal["epsilon", "boltzmann", "greedy"] = "epsilon"
-    """'epsilon': epsilon-greedy with one epsilon per game (Ape-X schedule below);
-    'boltzmann': sample from softmax over legal moves of q / act_temperature;
-    'greedy': argmax over legal moves (evaluation)."""
-    eps_base: float = 0.4
-    """Ape-X epsilon schedule base: eps_i = eps_base ** (1 + eps_alpha * i / (N - 1))
-    (Horgan et al. 2018, Ape-X: 0.4)."""
-    eps_alpha: float = 7.0
-    """Ape-X epsilon schedule exponent scale (Horgan et al. 2018: 7)."""
-    act_temperature: float = 1.0
-    """Boltzmann acting temperature (dimensionless, > 0); set it equal to the learner's
-    softmax-head temperature to act with the very policy TrajeDi differentiates. Our choice."""
-
-    def __post_init__(self) -> None:
-        check(0.0 <= self.eps_base <= 1.0, "eps_base", f"must be in [0, 1], got {self.eps_base}")
-        check(self.eps_alpha >= 0.0, "eps_alpha", f"must be >= 0, got {self.eps_alpha}")
-        check(self.act_temperature > 0.0, "act_temperature",
-              f"must be > 0, got {self.act_temperature}")
 
 
 def per_game_epsilons(num_games: int, cfg: ExplorationConfig) -> np.ndarray:

@@ -10,12 +10,10 @@ are identical (tests/test_hanabi_env.py runs them side by side):
   writes both seats' canonical encodings (its own writer of HLE's layout,
   renamed by Other-Play), legal masks and aux labels straight into the output
   arrays: no Python per game. See docs/hanabi_c.md.
-- ``"python"``: the reference. Each game is driven through pyhanabi's cffi
-  ``lib`` directly (the ``rl_env`` wrapper builds Python dicts per move and is
-  ~10x slower); the canonical observation of both seats is parsed from HLE's
-  bit string with one ``memmove`` per seat, and everything else (legal moves,
-  aux labels, Other-Play renaming, hiding the last action) is computed from
-  those bits with numpy over all games at once.
+- ``"python"``: the reference, in envs/hanabi_python.py (`PythonBackend`). Each
+  game is driven through pyhanabi's cffi ``lib`` directly; legal moves, aux
+  labels, Other-Play renaming and hiding the last action are computed from HLE's
+  bit strings with numpy over all games at once.
 
 Usage (a random legal policy)::
 
@@ -68,6 +66,7 @@ import numpy as np
 from hanabi_learning_environment import pyhanabi
 
 from envs.hanabi_layout import EncodingLayout, all_permutations
+from envs.hanabi_python import PythonBackend
 from envs.vec_env import IllegalActionError, StepOutput, check_actions
 from pbt.base.config import check
 
@@ -76,10 +75,7 @@ lib = pyhanabi.lib
 
 # HLE's HanabiMove::Type values (pyhanabi.HanabiMoveType).
 _PLAY, _DISCARD, _REVEAL_COLOR, _REVEAL_RANK = 1, 2, 3, 4
-_CHANCE = pyhanabi.CHANCE_PLAYER_ID
-_OUT_OF_LIFE_TOKENS = int(pyhanabi.HanabiEndOfGameType.OUT_OF_LIFE_TOKENS)
 _CARD_KNOWLEDGE = int(pyhanabi.AgentObservationType.CARD_KNOWLEDGE)
-_ASCII_ZERO, _ASCII_ONE = 48, 49
 
 
 @dataclass
@@ -276,29 +272,11 @@ class HanabiVecEnv:
         self._legal: np.ndarray | None = None            # [N, 2, A] of the last output
         self._arange = np.arange(N)
         self._closed = False
+        self._py: PythonBackend | None = None
         if self._cext is not None:
             self._init_c()
         else:
-            self._init_python()
-
-    def _init_python(self) -> None:
-        N, D, A = self.num_games, self.obs_dim, self.num_actions
-        # Flat gather indices of each (game, seat): into the [N, 2, 2D] byte scratch (bit j
-        # of the encoding is byte 2j) and into the [N, 2, A] true-frame legal mask.
-        row = np.arange(2 * N, dtype=np.intp).reshape(N, 2, 1)
-        self._obs_base, self._act_base = row * (2 * D), row * A
-        self._obs_index = self._obs_base + 2 * self._obs_src[0]                 # [N, 2, D]
-        self._act_index = self._act_base + self._act_to_true[0]                 # [N, 2, A]
-
-        # Per game: HLE state, and where its two encodings land in the byte scratch.
-        self._states = [ffi.new("pyhanabi_state_t*") for _ in range(N)]
-        self._live = [False] * N
-        self._obs_handle = ffi.new("pyhanabi_observation_t*")
-        self._enc_len = 2 * D - 1                        # "b,b,...,b"
-        self._scratch = np.zeros((N, 2, 2 * D), dtype=np.uint8)   # [N, 2, 2D] ASCII bytes
-        base = ffi.cast("char *", self._scratch.ctypes.data)
-        self._dst = [(base + (2 * g) * 2 * D, base + (2 * g + 1) * 2 * D) for g in range(N)]
-        self._score = [0] * N                            # running HLE score per game
+            self._py = PythonBackend(self)
 
     def _init_c(self) -> None:
         """The extension's env: it copies every table, and owns the N HLE states."""
@@ -434,19 +412,8 @@ class HanabiVecEnv:
             state = ffi.cast("pyhanabi_state_t *",
                              self._cext.lib.hb_state_address(self._cenv, game))
             return pyhanabi.HanabiState(None, state)
-        if not self._live[game]:
-            raise RuntimeError("hle_state: call reset() first")
-        return pyhanabi.HanabiState(None, self._states[game])
-
-    def _new_game(self, g: int) -> None:
-        st = self._states[g]
-        if self._live[g]:
-            lib.DeleteState(st)
-        lib.NewState(self._cgames[g], st)
-        self._live[g] = True
-        while lib.StateCurPlayer(st) == _CHANCE:
-            lib.StateDealRandomCard(st)
-        self._score[g] = 0
+        assert self._py is not None
+        return self._py.hle_state(game)
 
     def _draw_perms(self, games: np.ndarray) -> None:
         """New Other-Play permutations for ``games`` (identity for both seats when off)."""
@@ -461,24 +428,8 @@ class HanabiVecEnv:
         if self._cext is not None:
             self._colour_perm[games] = self._perms[ids]
         else:
-            self._obs_index[games] = self._obs_base[games] + 2 * self._obs_src[ids]
-            self._act_index[games] = self._act_base[games] + self._act_to_true[ids]
-
-    def _encode(self, g: int) -> None:
-        """Both seats' encodings of game g into the scratch, checking the text's length
-        (the hot loop in `step` copies a fixed 2D - 1 bytes without looking)."""
-        st, handle, enc, n = self._states[g], self._obs_handle, self._encoder, self._enc_len
-        for seat, dst in enumerate(self._dst[g]):
-            lib.NewObservation(st, seat, handle)
-            text = lib.EncodeObservation(enc, handle)
-            length = len(ffi.string(text))
-            if length != n:
-                lib.DeleteString(text)
-                lib.DeleteObservation(handle)
-                raise RuntimeError(f"HLE encoding text has {length} bytes, expected {n}")
-            ffi.memmove(dst, text, n)
-            lib.DeleteString(text)
-            lib.DeleteObservation(handle)
+            assert self._py is not None
+            self._py.set_perms(games, ids)
 
     # ------------------------------------------------------------------ API
 
@@ -493,14 +444,8 @@ class HanabiVecEnv:
             return self._observe_c(np.zeros(N, np.float32), np.zeros(N, bool),
                                    np.zeros(N, np.int32), self._colour_perm.copy(),
                                    np.zeros(N, bool))
-        for g in range(N):
-            self._new_game(g)
-            self._encode(g)
-        self._acting[:] = [lib.StateCurPlayer(st) for st in self._states]
-        self._draw_perms(self._arange)
-        perm = self._perms[self._perm_id]
-        return self._output(np.zeros(N, np.float32), np.zeros(N, bool), np.zeros(N, np.int32),
-                            perm, np.zeros(N, bool))
+        assert self._py is not None
+        return self._py.reset()
 
     def step(self, actions: np.ndarray) -> StepOutput:
         """Apply one move in every game.
@@ -517,13 +462,8 @@ class HanabiVecEnv:
         act = self._check_actions(actions)                                 # [N, 2] int64
         if self._cext is not None:
             return self._step_c(act)
-        ar, acting = self._arange, self._acting
-        chosen = act[ar, acting]                                           # [N]
-        ok = self._legal[ar, acting, chosen] & (act[ar, 1 - acting] == self.noop)
-        if not ok.all():
-            raise self._illegal(act, int(np.flatnonzero(~ok)[0]))
-        uids = self._act_to_true[self._perm_id[ar, acting], chosen].tolist()  # true-frame uids
-        return self._step_python(uids)
+        assert self._py is not None
+        return self._py.step(act)
 
     def _step_c(self, act: np.ndarray) -> StepOutput:
         """The kernel checks legality, renames to true colours and applies, all in C."""
@@ -569,66 +509,6 @@ class HanabiVecEnv:
             score=score, aux=aux, aux_mask=aux_mask, colour_perm=self._colour_perm.copy(),
             final_colour_perm=final_perm, bombed=bombed)
 
-    def _step_python(self, uids: list[int]) -> StepOutput:
-        N = self.num_games
-        prev_score = np.array(self._score, dtype=np.int64)
-        final_perm = self._perms[self._perm_id]                            # [N, 2, C]
-        done: list[int] = []
-        final: list[int] = []
-        bombed: list[bool] = []
-        player = [0] * N
-        # The hot loop: cffi calls only, bound to locals (attribute lookups on `lib` cost).
-        apply, cur, deal, status = (lib.StateApplyMove, lib.StateCurPlayer,
-                                    lib.StateDealRandomCard, lib.StateEndOfGameStatus)
-        get_score, new_obs, encode = lib.StateScore, lib.NewObservation, lib.EncodeObservation
-        free_text, free_obs, memmove = lib.DeleteString, lib.DeleteObservation, ffi.memmove
-        states, moves, is_play, score = self._states, self._moves, self._is_play, self._score
-        handle, enc, n_bytes, dsts = self._obs_handle, self._encoder, self._enc_len, self._dst
-        for g in range(N):
-            st = states[g]
-            u = uids[g]
-            apply(st, moves[u])
-            p = cur(st)
-            while p == _CHANCE:
-                deal(st)
-                p = cur(st)
-            end = status(st)
-            if end:
-                done.append(g)
-                final.append(get_score(st))
-                bombed.append(end == _OUT_OF_LIFE_TOKENS)
-                self._new_game(g)
-                p = cur(st)
-            elif is_play[u]:
-                score[g] = get_score(st)
-            player[g] = p
-            dst0, dst1 = dsts[g]
-            new_obs(st, 0, handle)
-            text = encode(enc, handle)
-            memmove(dst0, text, n_bytes)
-            free_text(text)
-            free_obs(handle)
-            new_obs(st, 1, handle)
-            text = encode(enc, handle)
-            memmove(dst1, text, n_bytes)
-            free_text(text)
-            free_obs(handle)
-        self._acting[:] = player
-
-        done_mask = np.zeros(N, dtype=bool)
-        final_score = np.zeros(N, dtype=np.int32)
-        bombed_mask = np.zeros(N, dtype=bool)
-        new_score = np.array(score, dtype=np.int64)
-        if done:
-            idx = np.array(done)
-            done_mask[idx] = True
-            final_score[idx] = final
-            bombed_mask[idx] = bombed
-            new_score[idx] = final              # reward of the last move, then reset to 0
-            self._draw_perms(idx)
-        reward = (new_score - prev_score).astype(np.float32)
-        return self._output(reward, done_mask, final_score, final_perm, bombed_mask)
-
     # ------------------------------------------------------------------ internals
 
     def _check_actions(self, actions: np.ndarray) -> np.ndarray:
@@ -647,57 +527,6 @@ class HanabiVecEnv:
             f"HanabiVecEnv.step: game {g}, seat {s} (acting): illegal action {a} "
             f"({self._names[a]}, in the seat's own colour frame); legal moves: {legal}")
 
-    def _output(self, reward: np.ndarray, done: np.ndarray, score: np.ndarray,
-                final_perm: np.ndarray, bombed: np.ndarray) -> StepOutput:
-        """Legal moves, aux labels and the seat-frame observations, all from the encodings."""
-        lay, N, ar = self.layout, self.num_games, self._arange
-        H, C, R, D = self.hand_size, self.num_colors, self.num_ranks, self.obs_dim
-        one = np.uint8(_ASCII_ONE)
-        raw = self._scratch[:, :, 0:2 * D - 1:2]        # [N, 2, D] view: ASCII '0'/'1', true frame
-        # Seat s's encoding shows seat 1 - s's hand, so reversing the seat axis gives true hands.
-        hands = (raw[:, ::-1, lay.partner_cards] == one).reshape(N, 2, H, C * R)  # [N, 2, H, CR]
-        present = hands.any(-1)                                            # [N, 2, H]
-        fw = (raw[:, 0, lay.fireworks] == one).reshape(N, C, R)            # [N, C, R] one-hot
-        level = (fw * np.arange(1, R + 1)).sum(-1)                         # [N, C] cards played
-        rank = np.arange(R)
-        label = np.where(rank == level[:, :, None], 0,
-                         np.where(rank < level[:, :, None], 1, 2)).reshape(N, C * R)
-        card = hands.argmax(-1).reshape(N, 2 * H)                          # [N, 2H] card index
-        aux = np.take_along_axis(label, card, axis=1).reshape(N, 2, H).astype(np.int8)
-        aux[~present] = 2
-
-        acting = self._acting
-        tokens = lay.information_tokens
-        info = (raw[ar, acting, tokens.start:tokens.stop] == one).sum(-1)  # [N]
-        own = present[ar, acting]                                          # [N, H]
-        # Cards the partner holds, over all its slots; max over a middle axis is ~5x faster than
-        # a multi-axis any here.
-        partner = hands[ar, 1 - acting].reshape(N, H, C, R).max(axis=1)  # [N, C, R]
-        moves = np.zeros((N, self.num_moves), dtype=bool)                  # [N, M] true frame
-        moves[:, self._play_uids] = own
-        moves[:, self._discard_uids] = own & (info < lay.max_information_tokens)[:, None]
-        can_hint = (info > 0)[:, None]
-        moves[:, self._colour_uids] = partner.any(axis=2) & can_hint
-        moves[:, self._rank_uids] = partner.any(axis=1) & can_hint
-        legal = np.zeros((N, 2, self.num_actions), dtype=bool)             # [N, 2, A]
-        legal[ar, acting, :self.num_moves] = moves
-        legal[ar, 1 - acting, self.noop] = True
-
-        if self.cfg.other_play:
-            # One gather straight from the ASCII scratch renames colours and drops commas.
-            obs = np.take(self._scratch.reshape(-1), self._obs_index)
-            obs -= np.uint8(_ASCII_ZERO)
-            legal = np.take(legal.reshape(-1), self._act_index)
-        else:
-            obs = raw - np.uint8(_ASCII_ZERO)                              # [N, 2, D] 0/1
-        if self.cfg.hide_last_action:
-            obs[:, :, lay.last_action] = 0
-        self._legal = legal.copy()      # callers may edit theirs; legality checks use ours
-        return StepOutput(
-            obs=obs, legal=legal, acting=acting.astype(np.int8), reward=reward, done=done,
-            score=score, aux=aux, aux_mask=present,
-            colour_perm=self._perms[self._perm_id], final_colour_perm=final_perm, bombed=bombed)
-
     def close(self) -> None:
         """Free the HLE states and moves (also done when the env is garbage-collected)."""
         if lib is None or getattr(self, "_closed", True):
@@ -708,10 +537,9 @@ class HanabiVecEnv:
         if cenv is not None and self._cext is not None:
             self._cext.ffi.release(cenv)       # hb_env_free: the states, before their moves go
             self._cenv = None
-        for g, st in enumerate(getattr(self, "_states", [])):
-            if self._live[g]:
-                lib.DeleteState(st)
-                self._live[g] = False
+        py = getattr(self, "_py", None)
+        if py is not None:
+            py.close()                         # the states, before their moves go
         for move in getattr(self, "_moves", []):
             lib.DeleteMove(move)
         self._moves = []

@@ -7,7 +7,9 @@
 Trains, for every seed, one run of each method with the configs in the `--configs` folder:
 `independent.yaml` (independently trained self-play agents; an older folder's `op.yaml` is taken
 for it, and `--methods op` is an alias), `pool_br.yaml` (a pool with a common BR, no diversity)
-and `trajedi.yaml` (the same pool with TrajeDi). Every run uses the serial runtime with one
+and `trajedi.yaml` (the same pool with TrajeDi); on request (`--methods`), the controls of the
+matrix-game study (configs/zsc2, docs/matrix_env.md): `trajedi_no_xp.yaml` (TrajeDi members
+without cross-play training) and `fixed_pool_br.yaml` (a BR of fixed scripted members). Every run uses the serial runtime with one
 thread and the wall-clock budget of its config (`budget.max_wall_s`), so at equal budgets each
 costs the same CPU time; `--parallel` runs go side by side (one per core). Runs that already
 finished (a final checkpoint exists) are skipped, so an interrupted study continues.
@@ -20,7 +22,7 @@ Then, with `launch/evaluate.py`:
 and writes OUT/summary.json and prints, per method, the Table 1 figures, the intra-pool XP / SP
 ratio and the pool's final JSD estimate (TensorBoard's `trajedi/jsd_mean`; logged when TrajeDi
 is on or `learner.trajedi.monitor` is true), and the BR-vs-BR difference in units of its
-standard error. Every XP SE is a delete-one-seed jackknife (`pbt.analysis.cluster_jackknife`:
+standard error (and each control's BR against the pool BR the same way). Every XP SE is a delete-one-seed jackknife (`pbt.analysis.cluster_jackknife`:
 deleting a seed drops every pair with its agent, so pairs that share an agent are not counted
 as independent); the difference's SE deletes each seed from both methods at once
 (`pbt.analysis.jackknife_difference`). The older over-pairs SEs stay beside them as
@@ -41,6 +43,8 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
 METHODS = ("independent", "pool_br", "trajedi")
+CONTROLS = ("trajedi_no_xp", "fixed_pool_br")
+"""The controls of the matrix-game study (configs/zsc2): run only when named in --methods."""
 ALIASES = {"op": "independent"}  # the name of the independent method in the older studies
 
 
@@ -108,17 +112,19 @@ def summarise(out: Path, labels: dict[str, str], seeds: list[int]) -> dict[str, 
         entry["intra_xp_over_sp_mean"] = _mean([r["xp_over_sp"] for r in intra])
         entry["jsd_final_mean"] = _mean(jsd)
         summary[method] = entry
-    if {"trajedi", "pool_br"} <= summary.keys():
-        a, b = (summary[m]["table1"]["xp"] for m in ("trajedi", "pool_br"))
+    for method in ("trajedi", *CONTROLS):
+        if not {method, "pool_br"} <= summary.keys():
+            continue
+        a, b = (summary[m]["table1"]["xp"] for m in (method, "pool_br"))
         if a and b:
             # the SE of the difference: a delete-one-seed jackknife over both methods at once
             # (pbt.analysis.jackknife_difference); the old one, from the pair SEs, beside it
-            diff, se = _jackknife_diff(jack["trajedi"], jack["pool_br"])
+            diff, se = _jackknife_diff(jack[method], jack["pool_br"])
             entry = {"diff": a["mean"] - b["mean"], "se_diff": se,
                      "z": diff / se if se is not None and se > 0 else None}
             if a.get("se_pairs") is not None and b.get("se_pairs") is not None:
                 entry["se_diff_pairs"] = math.sqrt(a["se_pairs"] ** 2 + b["se_pairs"] ** 2)
-            summary["trajedi_minus_pool_br_xp"] = entry
+            summary[f"{method}_minus_pool_br_xp"] = entry
     return summary
 
 
@@ -158,16 +164,18 @@ def print_summary(summary: dict[str, Any]) -> None:
     print("| method | SP | XP | intra-pool XP / SP | JSD (final) |")
     print("|---|---|---|---|---|")
     for method, e in summary.items():
-        if method == "trajedi_minus_pool_br_xp":
+        if method.endswith("_minus_pool_br_xp"):
             continue
         sp, xp = e["table1"]["sp"], e["table1"]["xp"]
         print(f"| {method} | {cell(sp)} | {cell(xp)} | {fmt(e['intra_xp_over_sp_mean'])} "
               f"| {fmt(e['jsd_final_mean'], 3)} |")
-    d = summary.get("trajedi_minus_pool_br_xp")
-    if d:
-        print(f"TrajeDi BR XP - pool BR XP = {d['diff']:.3f} +- {fmt(d['se_diff'], 3)} "
-              f"({fmt(d['z'])} jackknife standard errors; over pairs: +- "
-              f"{fmt(d.get('se_diff_pairs'), 3)})")
+    for method in ("trajedi", *CONTROLS):
+        d = summary.get(f"{method}_minus_pool_br_xp")
+        if d:
+            name = "TrajeDi" if method == "trajedi" else method
+            print(f"{name} BR XP - pool BR XP = {d['diff']:.3f} +- {fmt(d['se_diff'], 3)} "
+                  f"({fmt(d['z'])} jackknife standard errors; over pairs: +- "
+                  f"{fmt(d.get('se_diff_pairs'), 3)})")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -176,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--configs", type=Path, default=REPO / "configs" / "study",
                    help="folder holding independent.yaml (or op.yaml), pool_br.yaml, trajedi.yaml")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--methods", nargs="+", choices=METHODS + tuple(ALIASES), default=list(METHODS))
+    p.add_argument("--methods", nargs="+", choices=METHODS + CONTROLS + tuple(ALIASES), default=list(METHODS),
+                   help=f"default: {' '.join(METHODS)}; the controls {' and '.join(CONTROLS)} run when named")
     p.add_argument("--parallel", type=int, default=2, help="runs trained side by side")
     p.add_argument("--games", type=int, default=1000, help="evaluation games per pairing")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",

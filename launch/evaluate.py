@@ -66,6 +66,7 @@ if __package__ in (None, ""):  # run as a script: make the repo importable
 
 import torch  # noqa: E402
 
+from envs.factory import make_vec_env  # noqa: E402
 from pbt import analysis  # noqa: E402
 from pbt.base.config import ConfigError  # noqa: E402
 from pbt.checkpoint import CheckpointError  # noqa: E402
@@ -86,6 +87,52 @@ from pbt.report import (  # noqa: E402
 from pbt.report import weights_digest as weights_digest  # noqa: E402  (callers that import it from here)
 
 REPO = Path(__file__).resolve().parent.parent
+
+# What one game certainly costs while it is played and kept (pbt/evaluation.py): its moves
+# array (int16 x Evaluator.play's max_moves of 500) and both seats' uint8 observations while
+# its chunk of --batch games runs, then a score, a length (int64 each) and a bomb flag (bool)
+# per game of every pairing until the end. The networks' activations, the env's state and the
+# figures come on top, so this is a lower bound: what it refuses could never fit.
+MOVES_BYTES_PER_GAME = 2 * 500
+RECORD_BYTES_PER_GAME = 8 + 8 + 1
+
+
+def available_memory_bytes() -> int | None:
+    """Memory this machine can give now (MemAvailable of /proc/meminfo, else the free physical
+    pages); None when neither can be read."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def check_memory(methods: Sequence[Any], n_partners: int, games: int, batch: int,
+                 available: int | None) -> None:
+    """Refuse, before any game, a --games / --batch whose lower bound of memory (see
+    MOVES_BYTES_PER_GAME) exceeds `available` bytes."""
+    if available is None:
+        return
+    pairings = sum(len(method_pairs(len(m.agents))) + 2 * len(m.agents) * n_partners for m in methods)
+    obs_dim = 0
+    for m in methods:
+        probe = make_vec_env(m.env, 1, seed=0)
+        obs_dim = max(obs_dim, int(probe.obs_dim))
+        probe.close()
+    parallel = min(batch, games)
+    chunk = parallel * (MOVES_BYTES_PER_GAME + 2 * obs_dim)
+    kept = games * pairings * RECORD_BYTES_PER_GAME
+    if chunk + kept > available:
+        gib = 2.0 ** 30
+        raise InputError(f"--games {games} / --batch {batch}: needs at least {(chunk + kept) / gib:.1f} "
+                         f"GiB ({parallel} parallel games x {MOVES_BYTES_PER_GAME + 2 * obs_dim} B + "
+                         f"{games} games x {pairings} pairings x {RECORD_BYTES_PER_GAME} B kept), this "
+                         f"machine has {available / gib:.1f} GiB available; lower them")
 
 
 class ProgressBar:
@@ -179,6 +226,7 @@ def run(args: argparse.Namespace, use_ray: bool | None = None, print_fn: Callabl
     methods = [load_method(spec[0], spec[1:], args.agents) for spec in args.method]
     partners = list(dict.fromkeys(getattr(args, "partner", None) or []))
     check_partners(methods, partners)  # before any game
+    check_memory(methods, len(partners), args.games, args.batch, available_memory_bytes())
     if args.threads:
         torch.set_num_threads(args.threads)
     address = args.address or os.environ.get("RAY_ADDRESS")

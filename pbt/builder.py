@@ -10,13 +10,17 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from dataclasses import dataclass
-from typing import Any, overload
+from typing import Any
 
 import numpy as np
+import torch
 
 from agents.learner import R2D2Learner
+from agents.r2d2 import RecurrentQNet
 from envs.factory import make_vec_env
 from pbt.base.core import Batch, Episode, EpisodeBatch, EpisodeKind
+from pbt.base.core import SampleKey as SampleKey  # where callers import them from
+from pbt.base.core import sample_key as sample_key
 from pbt.pool_config import PoolConfig
 from pbt.rollout import RolloutWorker
 from pbt.schedule import batch_plan
@@ -45,37 +49,21 @@ def env_dims(cfg: PoolConfig) -> EnvDims:
     return dims
 
 
-SampleKey = tuple[np.ndarray, np.ndarray]
-"""(slots [B], generations [B]) of a sampled batch: what a priority update needs."""
-
-
-@overload
-def sample_key(batch: Batch) -> SampleKey: ...
-@overload
-def sample_key(batch: None) -> None: ...
-@overload
-def sample_key(batch: Batch | None) -> SampleKey | None: ...
-
-
-def sample_key(batch: Batch | None) -> SampleKey | None:
-    """The batch's (indices, generations); None for no batch. A batch that did not come
-    from a replay buffer (no generations) has no key: ValueError."""
-    if batch is None:
-        return None
-    if batch.generations is None:
-        raise ValueError("sample_key: the batch has no generations (not sampled from a replay buffer)")
-    return (batch.indices, batch.generations)
 
 
 class PolicyBuffers:
-    """A policy's SP buffer and (when it plays XP) its XP buffer: two `PrioritizedEpisodeReplay`s."""
+    """A policy's SP buffer and (when it trains on XP) its XP buffer: two `PrioritizedEpisodeReplay`s.
 
-    def __init__(self, policy_id: int, cfg: PoolConfig, seed: int, trains_on_xp: bool):
+    Whether it has an XP buffer is `pbt.schedule.batch_plan`'s decision. XP games of a policy
+    that has none (a member under `population.member_xp: false`, a fixed member) are not stored
+    for it: `add` and `add_batch` skip them (its partner's buffer keeps them)."""
+
+    def __init__(self, policy_id: int, cfg: PoolConfig, seed: int):
         self.policy_id = policy_id
+        plan = batch_plan(cfg.population, policy_id, cfg.learner.batch_size, cfg.xp_batch_size)
         self.sp = PrioritizedEpisodeReplay(cfg.replay, derive_seed(seed, "sp"), kind="sp", owner=policy_id)
         self.xp = (PrioritizedEpisodeReplay(cfg.replay, derive_seed(seed, "xp"), kind="xp", owner=policy_id)
-                   if trains_on_xp else None)
-        plan = batch_plan(cfg.population, policy_id, cfg.learner.batch_size, cfg.xp_batch_size)
+                   if plan.trains_on_xp else None)
         self.sp_batch = plan.sp
         self.xp_batch = plan.xp
         self.episodes_by_worker: dict[int, int] = {}
@@ -89,8 +77,15 @@ class PolicyBuffers:
 
     def add(self, episodes: list[Episode], owned: bool = True) -> None:
         """Store episodes; `owned`: their arrays are fresh and not used elsewhere (no copy)."""
-        for ep in episodes:
-            self.buffer(ep.kind).add(ep, copy=not owned)
+        kept = [ep for ep in episodes if not (ep.kind == "xp" and self.xp is None)]
+        by_kind: dict[EpisodeKind, list[Episode]] = {}
+        for ep in kept:  # (an xp episode is skipped: this policy does not train on XP)
+            by_kind.setdefault(ep.kind, []).append(ep)
+        # One sum-tree update per buffer (`add_many`: bit-identical to adding one by one; the
+        # SP and XP buffers are independent, so their order between each other is irrelevant).
+        for kind, group in by_kind.items():
+            self.buffer(kind).add_many(group, copy=not owned)
+        for ep in kept:
             self.episodes_by_worker[ep.worker] = self.episodes_by_worker.get(ep.worker, 0) + 1
             if ep.kind == "xp":
                 partner = ep.policy_ids[1] if ep.policy_ids[0] == self.policy_id else ep.policy_ids[0]
@@ -100,6 +95,8 @@ class PolicyBuffers:
         """Store a packed batch of one kind; unless `owned`, its arrays are copied once (Ray
         hands over read-only views into its object store, which the buffer must not pin)."""
         kind: EpisodeKind = "xp" if bool(batch.is_xp[0]) else "sp"
+        if kind == "xp" and self.xp is None:
+            return  # this policy does not train on XP (see the class docstring)
         self.buffer(kind).add_batch(batch, copy=not owned)
         for w, c in zip(*np.unique(batch.worker, return_counts=True), strict=True):
             self.episodes_by_worker[int(w)] = self.episodes_by_worker.get(int(w), 0) + int(c)
@@ -149,17 +146,41 @@ class PolicyBuffers:
 
 
 def make_learner(cfg: PoolConfig, policy_id: int, dims: EnvDims) -> R2D2Learner:
-    """The learner of `policy_id` (the BR's learner ignores the TrajeDi term by itself)."""
+    """The learner of `policy_id` (the BR's learner ignores the TrajeDi term by itself). A fixed
+    member's (`population.fixed_members`) holds its scripted weights and is never updated."""
     seed = derive_seed(cfg.seed, "learner", cfg.learner.seed)
     plan = batch_plan(cfg.population, policy_id, cfg.learner.batch_size, cfg.xp_batch_size)
-    return R2D2Learner(policy_id, cfg.population.n_members, dims.obs_dim, dims.num_actions,
-                       dims.hand_size, cfg.network, dataclasses.replace(cfg.learner, seed=seed),
-                       batch_weights=(plan.sp_weight, plan.xp_weight))
+    learner = R2D2Learner(policy_id, cfg.population.n_members, dims.obs_dim, dims.num_actions,
+                          dims.hand_size, cfg.network, dataclasses.replace(cfg.learner, seed=seed),
+                          batch_weights=(plan.sp_weight, plan.xp_weight))
+    if not plan.learns:
+        row, col = cfg.population.fixed_members[policy_id]
+        weights = fixed_member_weights(learner.net, len(cfg.matrix.payoff), row, col)
+        learner.net.load_state_dict(weights)
+        learner.target.load_state_dict(weights)
+    return learner
+
+
+def fixed_member_weights(net: RecurrentQNet, num_rows: int, row: int, col: int) -> dict[str, torch.Tensor]:
+    """Weights for `net` (a matrix-game network) whose greedy play is joint action (row, col),
+    1-based (`PopulationConfig.fixed_members`).
+
+    Every weight is 0 but the advantage head's bias, which is 1 at move S<row> (index row - 1)
+    and at move G<col> (index num_rows + col - 1), 0 elsewhere. With zero weights the feed-forward
+    layers and the LSTM output 0 whatever the input (tanh(0) = 0), so Q is that bias for every
+    observation (the dueling value is 0, and its mean over the legal moves shifts all of them
+    alike). The greedy move over the legal ones is then S<row> as the row player (only rows are
+    legal), G<col> as the column player, the no-op while waiting: exactly the cell.
+    """
+    weights = {k: torch.zeros_like(v) for k, v in net.state_dict().items()}
+    bias = weights["adv.bias"]  # [A]: rows S1..Sm, columns G1..Gk, no-op
+    bias[row - 1] = 1.0
+    bias[num_rows + col - 1] = 1.0
+    return weights
 
 
 def make_buffers(cfg: PoolConfig, policy_id: int) -> PolicyBuffers:
-    return PolicyBuffers(policy_id, cfg, derive_seed(cfg.seed, "replay", policy_id),
-                         trains_on_xp=cfg.population.train_br)
+    return PolicyBuffers(policy_id, cfg, derive_seed(cfg.seed, "replay", policy_id))
 
 
 def worker_seed(cfg: PoolConfig, worker_id: int, *, restart: int = 0, session: int = 0) -> int:
@@ -179,4 +200,4 @@ def make_worker(cfg: PoolConfig, worker_id: int, *, restart: int = 0, session: i
     return RolloutWorker(worker_id, cfg.game_config, cfg.network, cfg.exploration, cfg.population.policy_ids,
                          cfg.rollout.games_per_worker,
                          seed=worker_seed(cfg, worker_id, restart=restart, session=session),
-                         device=cfg.rollout.device)
+                         device=cfg.rollout.device, greedy=sorted(cfg.population.fixed_ids))

@@ -25,13 +25,9 @@ from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet
 from envs.factory import EnvConfig, make_vec_env
 from envs.vec_env import VecEnv
 from pbt.analysis import eval_figures
+from pbt.base.core import MAX_EVAL_SEED as MAX_SEED  # where callers import it from
 from pbt.base.core import policy_name
 from pbt.policies import BatchedPolicies, acting_device
-
-MAX_SEED = 2**32 - 1
-"""Largest evaluation seed (the smallest is 0, as for every env seed). Chunk k of a pairing
-plays env seed ``seed * 1000 + k``, which also seeds a torch generator (at most 2^64 - 1);
-32 bits keep every chunk's seed far inside that for any number of games."""
 
 
 @dataclass

@@ -7,8 +7,8 @@ run are identical. Tag scheme (``<p>`` is ``member0``.. or ``br``)::
     score/sp/<p>, score/xp/<member> (with the BR), score/xp/mean
     episode/length/<p>
     loss/td/<p>, loss/aux/<p>, aux/acc/<p>, learner/<extra>/<p>
-    trajedi/jsd/<member>, trajedi/jsd_mean,
-    trajedi/is_mean|is_max|is_ess|is_ess_unclipped|log_ratio_mean|log_ratio_max/<member>
+    trajedi/jsd/<member>, trajedi/jsd_tangent/<member>, trajedi/jsd_mean,
+    trajedi/is_mean|is_max|is_ess|is_ess_unclipped|is_clipped_frac|log_ratio_mean|log_ratio_max/<member>
     trajedi/alpha_eff|guard_slack|guard_lambda|guard_reference|guard_estimate/<member> (reward guard on)
     replay/sp_size/<p>, replay/xp_size/<p>
     snapshot/version/<p>, snapshot/worker_staleness/<p>, br/member_staleness/<member>
@@ -33,8 +33,9 @@ from pbt.schedule import Coordinator
 
 # learner extras with a dedicated tag; every other scalar goes to learner/<key>/<p>
 _NAMED = {"td_loss": "loss/td", "aux_loss": "loss/aux", "aux_acc": "aux/acc",
-          "jsd": "trajedi/jsd", "is_mean": "trajedi/is_mean", "is_max": "trajedi/is_max",
-          "is_ess": "trajedi/is_ess", "is_ess_unclipped": "trajedi/is_ess_unclipped",
+          "jsd": "trajedi/jsd", "jsd_tangent": "trajedi/jsd_tangent", "is_mean": "trajedi/is_mean",
+          "is_max": "trajedi/is_max", "is_ess": "trajedi/is_ess",
+          "is_ess_unclipped": "trajedi/is_ess_unclipped", "is_clipped_frac": "trajedi/is_clipped_frac",
           "log_ratio_mean": "trajedi/log_ratio_mean", "log_ratio_max": "trajedi/log_ratio_max",
           "alpha_eff": "trajedi/alpha_eff", "guard_slack": "trajedi/guard_slack",
           "guard_lambda": "trajedi/guard_lambda", "guard_reference": "trajedi/guard_reference",

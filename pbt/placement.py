@@ -1,10 +1,12 @@
 """What a run reserves on a Ray cluster, and whether a cluster can ever hold it. No Ray here.
 
-Only the learners and the rollout workers reserve resources; the replay, snapshot-store and
-logger actors and the evaluation tasks reserve none (`pbt.ray_runtime`). So a run needs
+Only the learners, the rollout workers and the evaluation task reserve resources; the replay,
+snapshot-store and logger actors reserve none (`pbt.ray_runtime`). The evaluation (one task
+at a time) reserves no CPU and, when the workers act on a GPU (`rollout.device` not 'cpu'),
+one worker's GPU share, so it plays on the workers' device. So a run needs
 
     CPUs = learners x ray.learner_num_cpus + workers x ray.worker_num_cpus
-    GPUs = learners x ray.learner_num_gpus + workers x ray.worker_num_gpus
+    GPUs = learners x ray.learner_num_gpus + (workers + eval) x ray.worker_num_gpus
 
 with learners = population.n_members (+ 1 with population.train_br) and workers =
 rollout.num_workers, and every single actor's share must fit on one node.
@@ -39,12 +41,16 @@ class Demand:
     learner_gpus: float
     worker_cpus: float
     worker_gpus: float = 0.0
+    eval_gpus: float = 0.0
+    """The evaluation task's GPU share: a worker's when the workers act on a GPU, else 0."""
 
     @classmethod
     def of(cls, cfg: PoolConfig) -> Demand:
         r = cfg.ray
+        eval_gpus = r.worker_num_gpus if cfg.rollout.device != "cpu" else 0.0
         return cls(len(cfg.population.policy_ids), cfg.rollout.num_workers,
-                   r.learner_num_cpus, r.learner_num_gpus, r.worker_num_cpus, r.worker_num_gpus)
+                   r.learner_num_cpus, r.learner_num_gpus, r.worker_num_cpus, r.worker_num_gpus,
+                   eval_gpus)
 
     def learner_resources(self) -> dict[str, float]:
         """What one learner actor reserves (its `ray.remote` options)."""
@@ -60,13 +66,14 @@ class Demand:
 
     @property
     def gpus(self) -> float:
-        return self.learners * self.learner_gpus + self.workers * self.worker_gpus
+        return self.learners * self.learner_gpus + self.workers * self.worker_gpus + self.eval_gpus
 
     def describe(self) -> str:
         """e.g. '3.5 CPUs (3 learners x 0.5 + 2 workers x 1) and 0 GPUs'."""
         cpus = (f"{_n(self.cpus)} CPUs ({self.learners} learners x {_n(self.learner_cpus)} + "
                 f"{self.workers} workers x {_n(self.worker_cpus)})")
         worker_gpus = f" + {self.workers} workers x {_n(self.worker_gpus)}" if self.worker_gpus > 0 else ""
+        worker_gpus += f" + evaluation {_n(self.eval_gpus)}" if self.eval_gpus > 0 else ""
         gpus = (f"{_n(self.gpus)} GPUs ({self.learners} learners x {_n(self.learner_gpus)}{worker_gpus})"
                 if self.gpus > 0 else "0 GPUs")
         return f"{cpus} and {gpus}"

@@ -14,7 +14,7 @@ leading block of it (`PaddedStateNet`).
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Iterable, Mapping
 
 import numpy as np
 import torch
@@ -67,12 +67,15 @@ class BatchedPolicies:
 
     `nets`: one network per policy id (moved to `device`, in eval mode). `exploration`: the
     rule of every move; `epsilons` [S] in [0, 1] are the slots' epsilons (epsilon mode; zeros
-    by default). `seed` seeds the torch generator of the random moves. Every slot must be
+    by default). `seed` seeds the torch generator of the random moves. `greedy`: policy ids
+    that always play their greedy move whatever the rule (scripted members,
+    `PopulationConfig.fixed_members`; they draw no random numbers). Every slot must be
     `assign`-ed a policy before the first `act`.
     """
 
     def __init__(self, nets: Mapping[int, RecurrentQNet], num_slots: int, exploration: ExplorationConfig,
-                 seed: int, device: str | torch.device = "cpu", epsilons: np.ndarray | None = None):
+                 seed: int, device: str | torch.device = "cpu", epsilons: np.ndarray | None = None,
+                 greedy: Iterable[int] = ()):
         if not nets:
             raise ValueError("BatchedPolicies: no networks")
         if num_slots < 1:
@@ -81,6 +84,11 @@ class BatchedPolicies:
         self.exploration = exploration
         self.num_slots = int(num_slots)
         self.nets: dict[int, RecurrentQNet] = dict(nets)
+        self.greedy = frozenset(int(p) for p in greedy)
+        unknown = sorted(self.greedy - set(self.nets))
+        if unknown:
+            raise ValueError(f"BatchedPolicies: greedy policies {unknown} have no network")
+        self._greedy_rule = ExplorationConfig(mode="greedy")
         for net in self.nets.values():
             net.to(self.device).eval()
         self.versions: dict[int, int] = {pid: -1 for pid in self.nets}
@@ -179,6 +187,10 @@ class BatchedPolicies:
         return (slots[:, :D].float(), slots[:, D:D + A].bool(), slots[:, D + A].bool(),
                 dev[head:].view(torch.int64))
 
+    def _rule(self, pid: int) -> ExplorationConfig:
+        """The acting rule of policy `pid`: greedy for a `greedy` one, else `exploration`."""
+        return self._greedy_rule if pid in self.greedy else self.exploration
+
     @torch.no_grad()
     def act(self, obs: np.ndarray, legal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """obs [S, D] uint8, legal [S, A] bool -> actions [S] int64, logp_mu [S] float32.
@@ -201,7 +213,7 @@ class BatchedPolicies:
         if len(groups) == 1:  # one policy acts in every slot: no gather / scatter
             pid = groups[0][0]
             q, (self.h, self.c) = self._steppers[pid].step(obs_t, legal_t, (self.h, self.c))
-            a, lp = select_actions(q, legal_t, self.slot_eps, self.exploration, self.gen, check=False)
+            a, lp = select_actions(q, legal_t, self.slot_eps, self._rule(pid), self.gen, check=False)
             out = torch.stack([a.to(torch.float32), lp])
         else:
             out = torch.empty((2, n2), dtype=torch.float32, device=self.device)
@@ -211,7 +223,7 @@ class BatchedPolicies:
                                                      (self.h[:, idx], self.c[:, idx]))
                 self.h[:, idx] = h
                 self.c[:, idx] = c
-                a, lp = select_actions(q, legal_t[idx], self.slot_eps[idx], self.exploration, self.gen,
+                a, lp = select_actions(q, legal_t[idx], self.slot_eps[idx], self._rule(pid), self.gen,
                                        check=False)
                 out[0, idx] = a.to(torch.float32)  # move ids are small: exact in float32
                 out[1, idx] = lp

@@ -10,16 +10,15 @@ from __future__ import annotations
 from dataclasses import MISSING, Field, dataclass, field, fields
 from typing import Any, Literal, Optional
 
-from agents.learner import LearnerConfig
-from agents.r2d2 import ExplorationConfig, NetworkConfig
+from agents.config import ExplorationConfig, LearnerConfig, NetworkConfig
 from envs.factory import EnvConfig, game_config
 from envs.hanabi import HanabiConfig
 from envs.matrix_env import MatrixEnvConfig
 from envs.signal_game import SignalGameConfig
 from pbt.base.config import ConfigError, check, to_dict
-from pbt.evaluation import MAX_SEED as MAX_EVAL_SEED
-from pbt.rollout import RolloutConfig
-from pbt.schedule import FlowConfig, PopulationConfig
+from pbt.base.core import MAX_EVAL_SEED
+from pbt.rollout_config import RolloutConfig
+from pbt.schedule import FlowConfig, PopulationConfig, batch_plan
 from replay.prioritized import ReplayConfig
 
 
@@ -200,8 +199,11 @@ class PoolConfig:
                   f"TrajeDi (learner.trajedi.alpha = {self.learner.trajedi.alpha}) needs a population "
                   f"of at least 2 members, got {self.population.n_members}")
         # the configured sizes; an eq7 BR's larger XP batch extends its own warm-up instead
-        # (pbt.schedule.Coordinator.may_update)
-        need = max(self.learner.batch_size, self.xp_batch_size if self.population.train_br else 0)
+        # (pbt.schedule.Coordinator.may_update); XP counts when some learner trains on it
+        pop = self.population
+        xp_trained = any(batch_plan(pop, p, self.learner.batch_size, self.xp_batch_size).trains_on_xp
+                         for p in pop.policy_ids)
+        need = max(self.learner.batch_size, self.xp_batch_size if xp_trained else 0)
         check(self.flow.warmup_episodes >= need, "flow.warmup_episodes",
               f"must be >= the batch sizes ({need}): a buffer cannot be sampled below its batch size")
         check(self.replay.capacity >= self.flow.warmup_episodes, "replay.capacity",
@@ -211,6 +213,8 @@ class PoolConfig:
                               "whose CPU time the driver does not see)", "budget.max_cpu_s")
         if self.eval.every_env_steps and self.eval.every_env_steps < self.rollout.games_per_worker:
             raise ConfigError("must be 0 or at least rollout.games_per_worker", "eval.every_env_steps")
+        if pop.fixed_members:
+            _check_fixed_members(self)
 
     @property
     def game_config(self) -> EnvConfig:
@@ -241,6 +245,19 @@ def _check_sane_bounds(cfg: PoolConfig) -> None:
           f"must be <= {MAX_TORCH_THREADS}, got {cfg.ray.learner_torch_threads}")
     check(cfg.signal.guess_reward <= MAX_GUESS_REWARD, "signal.guess_reward",
           f"must be <= {MAX_GUESS_REWARD}, got {cfg.signal.guess_reward}")
+
+
+def _check_fixed_members(cfg: PoolConfig) -> None:
+    """population.fixed_members names cells of the matrix game's payoff matrix (1-based)."""
+    key = "population.fixed_members"
+    if cfg.game != "matrix":
+        raise ConfigError(f"only valid with game: matrix (scripted [row, col] players), got game: "
+                          f"{cfg.game}", key)
+    rows, cols = len(cfg.matrix.payoff), len(cfg.matrix.payoff[0])
+    for i, (row, col) in enumerate(cfg.population.fixed_members):
+        check(1 <= row <= rows and 1 <= col <= cols, key,
+              f"member {i}: [{row}, {col}] is outside the {rows} x {cols} payoff matrix (1-based: "
+              f"rows 1-{rows}, columns 1-{cols})")
 
 
 def config_defaults() -> dict:

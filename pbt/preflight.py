@@ -69,6 +69,7 @@ from pbt.base.config import ConfigError, first_line
 from pbt.base.core import STEP_SPECS
 from pbt.checkpoint import CheckpointError, CheckpointReader, RunDirInUse, run_dir_holder
 from pbt.pool_config import PoolConfig
+from pbt.schedule import batch_plan
 
 
 class InputError(ValueError):
@@ -265,6 +266,12 @@ def _check_learner_device(cfg: PoolConfig, address: str | None) -> None:
     if here and device.index is not None and device.index >= torch.cuda.device_count():
         raise ConfigError(f"{cfg.learner.device!r} but this machine has {torch.cuda.device_count()} "
                           "CUDA device(s)", "learner.device")
+    if (cfg.runtime == "ray" and cfg.ray.learner_num_gpus == 0
+            and not os.environ.get("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES")):
+        # else the learner actor starts, finds no GPU, and fails only once it builds its network
+        raise ConfigError(f"{cfg.learner.device!r}, but learner actors reserve no GPU "
+                          "(ray.learner_num_gpus = 0) and Ray hides the GPUs from an actor that "
+                          "reserves none; set ray.learner_num_gpus > 0 or use 'cpu'", "learner.device")
     if (cfg.runtime == "ray" and cfg.ray.learner_num_gpus > 0 and device.index is not None
             and not os.environ.get("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES")):
         # a Ray actor sees only the GPUs it reserved, numbered from 0
@@ -385,7 +392,10 @@ def estimate_memory(cfg: PoolConfig, dims: Dims | None = None) -> list[MemoryPar
     n = cfg.population.n_members
     W, N = cfg.rollout.num_workers, cfg.rollout.games_per_worker
     params_bytes = 4 * network_params(cfg, d)
-    buffers = 2 if cfg.population.train_br else 1
+    # what each learner samples and whether its policy keeps an XP buffer (pbt.schedule.batch_plan)
+    plans = {p: batch_plan(cfg.population, p, cfg.learner.batch_size, cfg.xp_batch_size)
+             for p in cfg.population.policy_ids}
+    buffers = max(2 if plan.trains_on_xp else 1 for plan in plans.values())
     episode = T * stored_step_bytes(d) + EPISODE_RECORD_BYTES
     act = _activation_bytes(cfg, d)
 
@@ -398,10 +408,18 @@ def estimate_memory(cfg: PoolConfig, dims: Dims | None = None) -> list[MemoryPar
     call_steps = N * cfg.rollout.steps_per_call * stored_step_bytes(d) * 2  # unpacked cut + packed copy
 
     others = n - 1 if (cfg.learner.trajedi.alpha > 0 or cfg.learner.trajedi.monitor) else 0
-    sp_b, xp_b = cfg.learner.batch_size, (cfg.xp_batch_size if cfg.population.train_br else 0)
-    batch = T * (sp_b + xp_b) * unpacked_step_bytes(d)  # the collated batch (numpy, host)
-    if torch.device(cfg.learner.device).type == "cpu":  # else the activations are GPU memory
-        batch += T * 2 * (sp_b * (3 + others) + xp_b * 3) * act
+
+    def learner_batch(p: int) -> tuple[int, int, int, int]:
+        """(bytes, SP, XP, other members' passes) of one update's batches of learner p."""
+        sp_p, xp_p = plans[p].sp, plans[p].xp
+        o = others if p < n else 0  # the TrajeDi passes over the other members: members only
+        size = T * (sp_p + xp_p) * unpacked_step_bytes(d)  # the collated batch (numpy, host)
+        if torch.device(cfg.learner.device).type == "cpu":  # else the activations are GPU memory
+            size += T * 2 * (sp_p * (3 + o) + xp_p * 3) * act
+        return size, sp_p, xp_p, o
+
+    # the largest learner's (every learner process is bounded by it)
+    batch, sp_b, xp_b, others_b = max(learner_batch(p) for p in plans)
 
     pairs = P + (2 * n if cfg.population.br is not None else 0)
     eval_bytes = pairs * cfg.eval.games * (2 * T + 32) + min(cfg.eval.games, 256) * per_game
@@ -414,7 +432,7 @@ def estimate_memory(cfg: PoolConfig, dims: Dims | None = None) -> list[MemoryPar
                    f"{N} games x {per_game / 1e3:.1f} kB per worker"),
         MemoryPart("rollout.steps_per_call", "worker", W, call_steps,
                    f"episodes of {N} games x {cfg.rollout.steps_per_call} steps per call"),
-        MemoryPart("learner.batch_size" if sp_b * (3 + others) >= xp_b * 3 else "xp_batch_size",
+        MemoryPart("learner.batch_size" if sp_b * (3 + others_b) >= xp_b * 3 else "xp_batch_size",
                    "learner", P, batch,
                    f"batches of {sp_b} SP + {xp_b} XP episodes x {T} steps x 2 seats, activations"),
         MemoryPart("network", "learner", P, (5 + others) * params_bytes,

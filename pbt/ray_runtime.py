@@ -23,6 +23,8 @@ never waits silently on a dead actor.
 
 Ids: a *policy id* (0..n-1 members, n the BR) names a learner, a replay and a policy; a
 *process id* (`process_id()` of an actor, the OS process id) names the process an actor runs in.
+
+The actors and the evaluation task are in `pbt.ray_actors`; this module is the driver.
 """
 
 from __future__ import annotations
@@ -31,36 +33,36 @@ import contextlib
 import math
 import os
 import time
-import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import ray
-import torch
 from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 
 from pbt.base import layout
 from pbt.base.config import first_line
-from pbt.base.core import Batch, EpisodeBatch, Match, RolloutStats, Snapshot, policy_name, route
-from pbt.builder import EnvDims, PolicyBuffers, SampleKey, make_buffers, make_learner, make_worker
-from pbt.evaluation import evaluation_report
+from pbt.base.core import RolloutStats, policy_name
 from pbt.placement import FIX, Demand, PlacementError
 from pbt.pool_config import PoolConfig
+
+# the actors and the evaluation task (named here too: the driver and the tests use them so)
+from pbt.ray_actors import (
+    LearnerActor,
+    LoggerActor,
+    ReplayActor,
+    RolloutActor,
+    SnapshotStoreActor,
+    _remote_eval,
+)
 from pbt.runner import RunnerBase, RunSummary, StopOnInterrupt
-from pbt.snapshots import SnapshotStore
 from pbt.supervisor import Call, Supervisor
-from pbt.tb_logger import TBLogger
-from pbt.trainer import PolicyTrainer, TrainResult
+from pbt.trainer import TrainResult
 
 
 def _actor_class(cls: type) -> Any:
     """`cls` as Ray made it (`.remote`, `.options`): mypy skips ray (mypy.ini), so it sees
     the class a @ray.remote decorator returns as the plain class."""
     return cls
-
-
-def _set_threads(n: int) -> None:
-    torch.set_num_threads(max(int(n), 1))
 
 
 @contextlib.contextmanager
@@ -87,207 +89,6 @@ def _loopback_only():
             os.environ.pop(key, None)
         else:
             os.environ[key] = env
-
-
-# ------------------------------------------------------------------ actors
-
-
-@ray.remote(num_cpus=0)
-class SnapshotStoreActor(SnapshotStore):
-    """`SnapshotStore` in its own long-lived process."""
-
-
-@ray.remote(num_cpus=0)
-class LoggerActor:
-    def __init__(self, logdir: str):
-        # nobody waits on this actor's calls: a failed write is one warning line, not an error
-        self.tb = TBLogger(logdir, on_error="warn")
-
-    def scalars(self, step: int, values: dict[str, float]) -> None:
-        self.tb.scalars(step, values)
-
-    def image(self, tag: str, step: int, png: bytes) -> None:
-        self.tb.image(tag, step, png)
-
-    def close(self) -> None:
-        self.tb.close()
-
-
-@ray.remote(num_cpus=0)
-class ReplayActor:
-    """A policy's `PolicyBuffers` (SP + XP `PrioritizedEpisodeReplay`)."""
-
-    def __init__(self, cfg: PoolConfig, policy_id: int):
-        self.buffers: PolicyBuffers = make_buffers(cfg, policy_id)
-
-    def add_batch(self, batch: EpisodeBatch) -> dict[str, int]:
-        self.buffers.add_batch(batch)
-        return self.buffers.counts()
-
-    def sample(self) -> tuple[Batch, Batch | None] | None:
-        """(SP batch, XP batch or None), or None while a buffer holds fewer episodes than a
-        batch (a rebuilt or restored replay that the coordinator's counts run ahead of)."""
-        return self.buffers.sample() if self.buffers.can_sample() else None
-
-    def update_priorities(self, sp: SampleKey, sp_prio, xp: SampleKey | None, xp_prio) -> None:
-        self.buffers.update_priorities(sp, sp_prio, xp, xp_prio)
-
-    def counts(self) -> dict[str, int]:
-        return self.buffers.counts()
-
-    def process_id(self) -> int:
-        """The OS process id of this actor (liveness pings; tests kill it by this)."""
-        return os.getpid()
-
-    def episodes_by_worker(self) -> dict[int, int]:
-        return dict(self.buffers.episodes_by_worker)
-
-    def xp_partners(self) -> dict[int, int]:
-        return dict(self.buffers.xp_partners)
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.buffers.state_dict()
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.buffers.load_state_dict(state)
-
-
-class _ReplayProxy:
-    """`core.Replay` over a `ReplayActor` handle, for a trainer inside a learner actor."""
-
-    def __init__(self, handle: Any):
-        self.handle = handle
-
-    def sample(self) -> tuple[Batch, Batch | None] | None:
-        return ray.get(self.handle.sample.remote())
-
-    def update_priorities(self, sp: SampleKey, sp_prio, xp: SampleKey | None, xp_prio) -> None:
-        # not waited for: the next sample may still see the old priorities, which costs less
-        # than a round trip per update
-        self.handle.update_priorities.remote(sp, sp_prio, xp, xp_prio)
-
-
-class _StoreProxy:
-    """`core.Store` over a `SnapshotStoreActor` handle, for a trainer inside a learner actor."""
-
-    def __init__(self, handle: Any):
-        self.handle = handle
-
-    def put(self, snapshot: Snapshot) -> int:
-        return ray.get(self.handle.put.remote(snapshot))
-
-    def newer_than(self, held: dict[int, int], policy_ids: Iterable[int] | None = None
-                   ) -> dict[int, Snapshot]:
-        ids = None if policy_ids is None else list(policy_ids)
-        return ray.get(self.handle.newer_than.remote(held, ids))
-
-
-@ray.remote
-class LearnerActor:
-    """A `PolicyTrainer` that samples from its own `ReplayActor` and publishes to the store."""
-
-    def __init__(self, cfg: PoolConfig, policy_id: int, dims: EnvDims, replay, store):
-        _set_threads(cfg.ray.learner_torch_threads)
-        self.policy_id = policy_id
-        self.learner = make_learner(cfg, policy_id, dims)
-        self.trainer = PolicyTrainer.of(cfg, self.learner, _ReplayProxy(replay), _StoreProxy(store))
-
-    def num_updates(self) -> int:
-        return self.learner.num_updates
-
-    def set_replay(self, replay) -> None:
-        """Sample from `replay` from now on (a rebuilt replay actor)."""
-        self.trainer.replay = _ReplayProxy(replay)
-
-    def process_id(self) -> int:
-        """The OS process id of this actor (liveness pings; tests kill it by this)."""
-        return os.getpid()
-
-    def set_version_floor(self, version: int) -> None:
-        """Publish versions >= `version` from now on."""
-        self.trainer.set_version_floor(version)
-
-    def publish(self) -> int:
-        return self.trainer.publish()
-
-    def train(self, num_updates: int) -> TrainResult:
-        """Run up to `num_updates` updates (fewer when the replay runs short)."""
-        return self.trainer.train(num_updates)
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.learner.state_dict()
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.learner.load_state_dict(state)
-
-
-@ray.remote
-class RolloutActor:
-    """A `RolloutWorker` that refreshes snapshots per call and pushes episodes to the replays."""
-
-    def __init__(self, cfg: PoolConfig, worker_id: int, replays: dict[int, Any], store, session: int = 0):
-        _set_threads(cfg.rollout.torch_threads)
-        with warnings.catch_warnings():  # the property warns about an internal deprecated call
-            warnings.simplefilter("ignore")
-            restarted = ray.get_runtime_context().was_current_actor_reconstructed
-        # a restarted worker must not replay the random stream of its previous life
-        restart = int.from_bytes(os.urandom(4), "little") if restarted else 0
-        self.worker = make_worker(cfg, worker_id, restart=restart, session=session)
-        self.replays, self.store = replays, store
-        self.worker_id = worker_id
-        # inserts of the previous call, still in flight, and its stats (reported once they land)
-        self._pending: tuple[list[Any], RolloutStats] | None = None
-
-    def process_id(self) -> int:
-        """The OS process id of this actor (restart waits; tests kill it by this)."""
-        return os.getpid()
-
-    def node(self) -> str:
-        return ray.get_runtime_context().get_node_id()
-
-    def set_replays(self, replays: dict[int, Any]) -> None:
-        self.replays = replays
-
-    def run(self, num_steps: int, matches: list[Match]) -> RolloutStats:
-        """Play `num_steps` steps; return the stats of the PREVIOUS call, whose episodes are now
-        in replay (the coordinator counts an episode only once it is there).
-
-        This call's inserts stay in flight while the next call plays: waiting for them here
-        would leave the core idle while the replay actors copy the episodes in.
-        """
-        confirmed = self.flush()
-        if matches != self.worker.matches:
-            self.worker.set_matches(matches)
-        newer = ray.get(self.store.newer_than.remote(self.worker.versions))
-        self.worker.set_snapshots(newer)
-        episodes, stats = self.worker.run(num_steps)
-        refs = [self.replays[p].add_batch.remote(EpisodeBatch.pack(group))
-                for (p, _), group in route(episodes).items()]
-        self._pending = (refs, stats)
-        return confirmed
-
-    def flush(self) -> RolloutStats:
-        """Wait for the pending inserts; their call's stats (empty stats if none were pending)."""
-        if self._pending is None:
-            return RolloutStats.collect(self.worker_id, 0, 0.0, [], self.worker.versions)
-        refs, stats = self._pending
-        self._pending = None
-        try:
-            ray.get(refs)
-        except RayActorError:
-            # a replay died with some of these episodes: none of the call's episodes is
-            # reported, so the coordinator never counts one that is not in a buffer (the
-            # driver rebuilds the replay and sends this worker the new handle)
-            return RolloutStats.collect(self.worker_id, 0, 0.0, [], self.worker.versions)
-        return stats
-
-
-@ray.remote
-def _remote_eval(cfg: PoolConfig, weights: dict[int, Any]):
-    _set_threads(1)
-    pop = cfg.population
-    return evaluation_report(cfg.game_config, cfg.network, weights, pop.n_members, pop.br, cfg.eval.games,
-                             cfg.eval.seed, cfg.eval.figures)
 
 
 # ------------------------------------------------------------------ driver
@@ -531,8 +332,16 @@ class RayRunner(RunnerBase):
     def _start_eval(self) -> None:
         if any(c.role == "eval" for c in self.inflight.values()):
             return
-        ref = _remote_eval.options(num_cpus=0).remote(self._cfg_ref, self._weights())
-        self.inflight[ref] = Call("eval", 0, time.monotonic())
+        self.inflight[self._eval_task()] = Call("eval", 0, time.monotonic())
+
+    def _eval_task(self):
+        """Start the evaluation of the latest snapshots (one task, no CPU reserved: it runs
+        while the workers wait for the learners)."""
+        return _remote_eval.options(num_cpus=0, num_gpus=self.demand.eval_gpus).remote(
+            self._cfg_ref, self._weights())
+
+    def evaluation(self) -> tuple[dict[str, float], dict[str, bytes]]:
+        return ray.get(self._eval_task(), timeout=self.cfg.ray.call_timeout_s)
 
     def _weights(self) -> dict[int, Any]:
         return {p: s.weights for p, s in ray.get(self.store.get.remote(),
@@ -583,17 +392,19 @@ class RayRunner(RunnerBase):
             self.release()
 
     def finish(self) -> RunSummary:
-        timeout = self.cfg.ray.call_timeout_s
-        self._drain()
-        for p, actor in self.learners.items():
-            self.coord.record_publish(p, ray.get(actor.publish.remote(), timeout=timeout))
+        self._drain()  # every call in flight settled before the end (`RunnerBase.finish`)
+        summary = super().finish()
+        self.shutdown()
+        return summary
+
+    def finish_learners(self) -> dict[int, TrainResult]:
+        results = ray.get([a.finish.remote() for a in self.learners.values()],
+                          timeout=self.cfg.ray.call_timeout_s)
         self._refresh_replay_metrics()
-        # the final checkpoint first (once; not again if nothing changed since the last one),
-        # so a failing evaluation loses nothing
-        path = self.checkpoint_if_changed(final=True)
-        self.on_eval(*ray.get(_remote_eval.options(num_cpus=0).remote(self._cfg_ref, self._weights()),
-                              timeout=timeout))
-        self.periodic(force=True, checkpoint=False)
+        return dict(zip(self.learners, results, strict=True))
+
+    def summary(self, checkpoint: Path) -> RunSummary:
+        timeout = self.cfg.ray.call_timeout_s
         by_worker: dict[int, int] = {}
         for counts in ray.get([a.episodes_by_worker.remote() for a in self.replays.values()],
                               timeout=timeout):
@@ -601,14 +412,12 @@ class RayRunner(RunnerBase):
                 by_worker[w] = by_worker.get(w, 0) + c
         partners = (ray.get(self.replays[self.br].xp_partners.remote(), timeout=timeout)
                     if self.br is not None else {})
-        summary = RunSummary(
-            env_steps=self.coord.env_steps, updates=dict(self.coord.updates), checkpoint=path,
+        return RunSummary(
+            env_steps=self.coord.env_steps, updates=dict(self.coord.updates), checkpoint=checkpoint,
             eval=dict(self.metrics.eval), episodes_by_worker=dict(self.coord.episodes_by_worker),
             replay_episodes_by_worker=by_worker, br_xp_partners=partners,
             worker_restarts=self.worker_restarts, learner_rebuilds=self.learner_rebuilds,
             replay_rebuilds=self.replay_rebuilds)
-        self.shutdown()
-        return summary
 
     def shutdown(self) -> None:
         """Stop what this runner started (actors; the Ray instance if it started one)."""

@@ -18,8 +18,7 @@ and cut into `Episode` records when a game ends. Ray-free: the Ray actor in
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -27,38 +26,10 @@ import torch
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, per_game_epsilons
 from envs.factory import EnvConfig, make_vec_env
 from envs.vec_env import StepOutput
-from pbt.base.config import check
 from pbt.base.core import Episode, EpisodeKind, EpisodeSummary, Match, RolloutStats, Snapshot
 from pbt.policies import BatchedPolicies
 from pbt.policies import acting_device as acting_device  # RolloutConfig.device's meaning
-
-
-@dataclass
-class RolloutConfig:
-    """Rollout workers (each runs one batched env)."""
-
-    num_workers: int = 2
-    """Rollout workers (Ray actors, or objects stepped in turn in serial mode)."""
-    games_per_worker: int = 64
-    """Games each worker steps together (the env's batch N; acting batch is 2N slots)."""
-    steps_per_call: int = 100
-    """Env batch steps per rollout call (each makes one move in each of the N games). A call is
-    the unit of work the coordinator hands out, and snapshots refresh between calls."""
-    torch_threads: int = 1
-    """Intra-op threads for acting. 1: workers are parallel across processes, not inside one."""
-    device: Literal["cpu", "cuda", "auto"] = "cpu"
-    """Torch device of the workers' batched networks: 'cpu', 'cuda', or 'auto' (cuda where the
-    worker's process sees a CUDA device, else cpu). Under Ray a worker sees a GPU only when it
-    reserves one (ray.worker_num_gpus > 0; fractions let workers share a GPU). Observations go
-    to the device once per step and actions come back once per step."""
-
-    def __post_init__(self) -> None:
-        check(self.num_workers >= 1, "num_workers", f"must be >= 1, got {self.num_workers}")
-        check(self.games_per_worker >= 1, "games_per_worker", f"must be >= 1, got {self.games_per_worker}")
-        check(self.steps_per_call >= 1, "steps_per_call", f"must be >= 1, got {self.steps_per_call}")
-        check(self.torch_threads >= 1, "torch_threads", f"must be >= 1, got {self.torch_threads}")
-        check(self.device in ("cpu", "cuda", "auto"), "device",
-              f"must be 'cpu', 'cuda' or 'auto', got {self.device!r}")
+from pbt.rollout_config import RolloutConfig as RolloutConfig  # torch-free; imported here too
 
 
 class _EpisodeBuffers:
@@ -92,7 +63,8 @@ class RolloutWorker:
 
     def __init__(self, worker_id: int, env_cfg: EnvConfig, net_cfg: NetworkConfig,
                  exploration: ExplorationConfig, policy_ids: Sequence[int], num_games: int,
-                 seed: int, record: bool = True, device: str | torch.device = "cpu"):
+                 seed: int, record: bool = True, device: str | torch.device = "cpu",
+                 greedy: Sequence[int] = ()):
         self.worker_id = worker_id
         self.record = record
         self.env = make_vec_env(env_cfg, num_games, seed=seed)
@@ -102,7 +74,9 @@ class RolloutWorker:
                 for pid in self.policy_ids}
         # one epsilon per game, shared by its two seats: [2N]
         eps = np.repeat(per_game_epsilons(num_games, exploration), 2)
-        self.policies = BatchedPolicies(nets, 2 * num_games, exploration, seed, device, epsilons=eps)
+        # `greedy`: scripted policies (fixed members), which never explore
+        self.policies = BatchedPolicies(nets, 2 * num_games, exploration, seed, device, epsilons=eps,
+                                        greedy=greedy)
         self.rng = np.random.default_rng(seed)  # XP seat orders
         self.matches: list[Match] = []
         self.cursor = int(worker_id)  # workers start at different points of the cycle

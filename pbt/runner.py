@@ -35,7 +35,7 @@ import yaml
 
 from pbt.base import layout
 from pbt.base.config import first_line, to_dict
-from pbt.base.core import Actor, Learner, Snapshot, policy_name, route
+from pbt.base.core import Actor, Learner, policy_name, route
 from pbt.builder import (
     EnvDims,
     PolicyBuffers,
@@ -62,6 +62,16 @@ from pbt.snapshots import SnapshotStore
 from pbt.tb_logger import TBLogger, TBWriteError
 from pbt.trainer import PolicyTrainer, TrainResult
 from replay.checkpoint import load_state, save_state
+
+
+def play_evaluation(cfg: PoolConfig, weights: dict[int, Any], device: str
+                    ) -> tuple[dict[str, float], dict[str, bytes]]:
+    """The run's evaluation (periodic and final) of the policies' `weights` on `device`, the one
+    call both runtimes make (the serial runner in its process, the Ray runner in a task): its
+    TensorBoard scalars and figures (`pbt.evaluation.evaluation_report`)."""
+    pop = cfg.population
+    return evaluation_report(cfg.game_config, cfg.network, weights, pop.n_members, pop.br,
+                             cfg.eval.games, cfg.eval.seed, cfg.eval.figures, device=device)
 
 
 def _print(message: str) -> None:
@@ -450,14 +460,32 @@ class RunnerBase(abc.ABC):
     @abc.abstractmethod
     def log_images(self, step: int, images: dict[str, bytes]) -> None: ...
 
-    def evaluate_now(self, snapshots: dict[int, Snapshot]) -> None:
-        """Play the evaluation pairings in this process, on the workers' device (`rollout.device`);
-        scalars to the metrics, figures to TB."""
-        scalars, images = evaluation_report(
-            self.cfg.game_config, self.cfg.network, {p: s.weights for p, s in snapshots.items()}, self.n,
-            self.br, self.cfg.eval.games, self.cfg.eval.seed, self.cfg.eval.figures,
-            device=self.cfg.rollout.device)
-        self.on_eval(scalars, images)
+    @abc.abstractmethod
+    def evaluation(self) -> tuple[dict[str, float], dict[str, bytes]]:
+        """Play the evaluation of the latest snapshots now (`play_evaluation`, on the workers'
+        device `rollout.device`) and wait for it: its scalars and figures."""
+
+    @abc.abstractmethod
+    def finish_learners(self) -> dict[int, TrainResult]:
+        """Every learner's end of the run (`PolicyTrainer.finish`: the repairing guard's final
+        check, then the last snapshot), by policy id."""
+
+    @abc.abstractmethod
+    def summary(self, checkpoint: Path) -> RunSummary:
+        """The run's `RunSummary`, its final checkpoint being `checkpoint`."""
+
+    def finish(self) -> RunSummary:
+        """The end of a run, for both runtimes (the Ray runner drains its calls first): the
+        learners' last snapshots, the final checkpoint, the final evaluation, the last
+        TensorBoard and progress lines."""
+        for p, result in self.finish_learners().items():
+            self.record_trained(p, result)
+        # the final checkpoint first (once; not again if nothing changed since the last one),
+        # so a failing evaluation loses nothing
+        path = self.checkpoint_if_changed(final=True)
+        self.on_eval(*self.evaluation())
+        self.periodic(force=True, checkpoint=False)
+        return self.summary(path)
 
     def on_eval(self, scalars: dict[str, float], images: dict[str, bytes]) -> None:
         self.metrics.eval = scalars
@@ -530,6 +558,10 @@ class SerialRunner(RunnerBase):
             for p, state in buffers.items():
                 self.buffers[p].load_state_dict(state)
         self.store.load_state_dict(store)
+        # a restore at the guard's final check published one version past the update count:
+        # publish past it (as the Ray runtime does; a no-op otherwise, held <= num_updates)
+        for p, version in self.store.versions().items():
+            self.trainers[p].set_version_floor(version)
 
     def log_scalars(self, step: int, scalars: dict[str, float]) -> None:
         try:
@@ -587,23 +619,23 @@ class SerialRunner(RunnerBase):
         for p in self.policy_ids:
             self.metrics.on_replay(p, self.buffers[p].counts())
         if self.eval_due():
-            self.evaluate_now(self.store.get())
+            self.on_eval(*self.evaluation())
         self.periodic()
 
-    def finish(self) -> RunSummary:
-        for p, trainer in self.trainers.items():
-            self.coord.record_publish(p, trainer.publish())
-        # the final checkpoint first (once; not again if nothing changed since the last one),
-        # so a failing evaluation loses nothing
-        path = self.checkpoint_if_changed(final=True)
-        self.evaluate_now(self.store.get())
-        self.periodic(force=True, checkpoint=False)
+    def finish_learners(self) -> dict[int, TrainResult]:
+        return {p: trainer.finish() for p, trainer in self.trainers.items()}
+
+    def evaluation(self) -> tuple[dict[str, float], dict[str, bytes]]:
+        weights = {p: s.weights for p, s in self.store.get().items()}
+        return play_evaluation(self.cfg, weights, self.cfg.rollout.device)  # in this process
+
+    def summary(self, checkpoint: Path) -> RunSummary:
         by_worker: dict[int, int] = {}
         for buffers in self.buffers.values():
             for w, c in buffers.episodes_by_worker.items():
                 by_worker[w] = by_worker.get(w, 0) + c
         return RunSummary(
-            env_steps=self.coord.env_steps, updates=dict(self.coord.updates), checkpoint=path,
+            env_steps=self.coord.env_steps, updates=dict(self.coord.updates), checkpoint=checkpoint,
             eval=dict(self.metrics.eval), episodes_by_worker=dict(self.coord.episodes_by_worker),
             replay_episodes_by_worker=by_worker,
             br_xp_partners=dict(self.buffers[self.br].xp_partners) if self.br is not None else {},

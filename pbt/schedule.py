@@ -33,7 +33,7 @@ Serial runtime: ``may_update(p)`` before each single update, then
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -65,6 +65,23 @@ class PopulationConfig:
     waits until its XP buffer holds that larger batch). 'equal':
     learner.batch_size SP + xp_batch_size XP episodes, losses 1:1 (every run before this key).
     Members are 1:1 either way (eq. 7: J(pi_i) + J_XP(BR, pi_i))."""
+    member_xp: bool = True
+    """Whether the members train on their cross-play games with the BR (Algorithm 1: true).
+    false: a member learns from its SP games (and the TrajeDi term) only; the XP games are still
+    played and train the BR as before, but members keep no XP buffer and sample no XP batch
+    (`batch_plan`). The control `trajedi_no_xp` of configs/zsc2 (docs/matrix_env.md): it takes
+    away the pull of the BR's cross-play on the members."""
+    fixed_members: list[list[int]] = field(default_factory=list)
+    """Scripted members that never learn (game: matrix only): one [row, col] per member, 1-based
+    as docs/matrix_env.md names them ([1, 1] is (r1, c1)); [] (the default): every member learns.
+    Member i plays joint action (row, col) deterministically: the row as seat 0, the column as
+    seat 1, never exploring. Its network holds weights whose greedy moves are exactly those
+    (`pbt.builder.fixed_member_weights`), so snapshots, evaluation and checkpoints treat it as
+    any member; its learner never updates (`batch_plan`), and it plays no SP games in training
+    (nobody would learn from them). Needs train_br: the BR is the only learner, and its ratio
+    bound (flow.br_updates_per_member_update) counts learning members only, so with every member
+    fixed it does not hold the BR. The control `fixed_pool_br` of configs/zsc2: the BR of a
+    hand-set diverse pool, the upper bound."""
 
     def __post_init__(self) -> None:
         check(self.n_members >= 1, "n_members", f"must be >= 1, got {self.n_members}")
@@ -75,6 +92,13 @@ class PopulationConfig:
         if self.train_br:
             check(self.xp_weight > 0, "xp_weight", "must be > 0 when train_br is true: the BR "
                   "learns only from XP games with the members")
+        if self.fixed_members:
+            check(len(self.fixed_members) == self.n_members, "fixed_members",
+                  f"needs one [row, col] per member ({self.n_members}), got {len(self.fixed_members)}")
+            for i, cell in enumerate(self.fixed_members):
+                check(len(cell) == 2, "fixed_members", f"member {i}: expected [row, col], got {cell!r}")
+            check(self.train_br, "fixed_members", "needs train_br: true (fixed members never "
+                  "learn; the BR is the only learner)")
 
     @property
     def policy_ids(self) -> list[int]:
@@ -84,6 +108,11 @@ class PopulationConfig:
     @property
     def br(self) -> int | None:
         return br_id(self.n_members) if self.train_br else None
+
+    @property
+    def fixed_ids(self) -> frozenset[int]:
+        """Policy ids of the scripted members (`fixed_members`; empty when every member learns)."""
+        return frozenset(range(len(self.fixed_members)))
 
 
 @dataclass(frozen=True)
@@ -98,18 +127,33 @@ class BatchPlan:
     """Weight of the SP batch's loss (TD + aux, each a mean over the batch)."""
     xp_weight: float
     """Weight of the XP batch's loss."""
+    learns: bool = True
+    """False: a scripted member (`PopulationConfig.fixed_members`), never updated."""
+
+    @property
+    def trains_on_xp(self) -> bool:
+        """The learner samples XP batches, so its policy keeps an XP buffer."""
+        return self.xp > 0
 
 
 def batch_plan(pop: PopulationConfig, policy_id: int, sp_batch: int, xp_batch: int) -> BatchPlan:
-    """The batch sizes and loss weights of learner `policy_id` (docs/design.md §10).
+    """The batch sizes and loss weights of learner `policy_id` (docs/design.md §10): the one
+    place that decides whether a policy learns, whether it trains on XP (`xp > 0`: it keeps an
+    XP buffer, and its XP games are stored and counted for it) and on what batches. The
+    coordinator, the buffers, the learners, the preflight memory estimate and PoolConfig's
+    checks all ask it.
 
     `sp_batch`, `xp_batch`: learner.batch_size and xp_batch_size. Members, and the BR under
     'equal', get (sp_batch, xp_batch) with weights 1:1. The BR under 'eq7' (n members) gets the
     same total T = sp_batch + xp_batch split as xp = round(T n / (n + 1)) (kept in [1, T - 1]),
     sp = T - xp, with weights 2/(n+1) on SP and 2n/(n+1) on XP: in expectation its loss is
     eq. 7's J(BR) + sum_i J_XP(BR, pi_i) up to the factor 2/(n+1), whatever the rounding.
+    Without a BR nobody trains on XP. With `member_xp` false the members get (sp_batch, 0) and
+    the BR's plan is unchanged. A fixed member (`fixed_members`) samples nothing and never learns.
     """
-    if pop.br is None:
+    if policy_id in pop.fixed_ids:
+        return BatchPlan(0, 0, 1.0, 1.0, learns=False)
+    if pop.br is None or (policy_id != pop.br and not pop.member_xp):
         return BatchPlan(sp_batch, 0, 1.0, 1.0)
     if policy_id != pop.br or pop.br_weighting == "equal":
         return BatchPlan(sp_batch, xp_batch, 1.0, 1.0)
@@ -230,7 +274,8 @@ class Coordinator:
         """The weighted list every worker cycles through (SP per policy, XP per member)."""
         weights: list[tuple[Match, float]] = []
         for i in range(self.pop.n_members):
-            weights.append((Match((i, i), "sp"), 1.0))
+            if i not in self.pop.fixed_ids:  # a scripted member learns nothing from its SP
+                weights.append((Match((i, i), "sp"), 1.0))
             if self.br is not None:
                 weights.append((Match((i, self.br), "xp"), self.pop.xp_weight))
         if self.br is not None:
@@ -251,6 +296,8 @@ class Coordinator:
         self.episodes_by_worker[stats.worker] = self.episodes_by_worker.get(stats.worker, 0) + E
         ids, xp = stats.policy_ids, stats.is_xp  # [E, 2], [E]
         for dest, n in route_counts(ids, xp).items():
+            if dest[1] == "xp" and not self.trains_on_xp(dest[0]):
+                continue  # not stored for that policy (`PolicyBuffers.add`): not its insert
             self.inserted[dest] = self.inserted.get(dest, 0) + n
         if self.br is not None and xp.any():
             x_ids, x_ver = ids[xp], stats.policy_versions[xp]
@@ -283,13 +330,22 @@ class Coordinator:
         self.published[policy_id] = max(self.published[policy_id], version)
 
     # --------------------------------------------------------------- decisions
+    def plan(self, policy_id: int) -> BatchPlan:
+        """`batch_plan` of learner `policy_id`."""
+        return batch_plan(self.pop, policy_id, self.sp_batch, self.xp_batch)
+
     def trains_on_xp(self, policy_id: int) -> bool:
-        return self.br is not None
+        return self.plan(policy_id).trains_on_xp
 
     def batch_sizes(self, policy_id: int) -> tuple[int, int]:
         """(SP, XP) episodes per update of learner `policy_id` (`batch_plan`)."""
-        plan = batch_plan(self.pop, policy_id, self.sp_batch, self.xp_batch)
-        return (plan.sp, plan.xp if self.trains_on_xp(policy_id) else 0)
+        plan = self.plan(policy_id)
+        return (plan.sp, plan.xp)
+
+    def _slowest_member(self) -> int | None:
+        """Fewest updates of a learning member (None: every member is fixed)."""
+        counts = [self.updates[i] for i in range(self.pop.n_members) if i not in self.pop.fixed_ids]
+        return min(counts) if counts else None
 
     def _inserted(self, policy_id: int) -> int:
         return self.inserted.get((policy_id, "sp"), 0) + self.inserted.get((policy_id, "xp"), 0)
@@ -308,6 +364,9 @@ class Coordinator:
 
     def may_update(self, policy_id: int) -> bool:
         """Whether learner `policy_id` may run one more update now (reason in `self.blocked`)."""
+        if not self.plan(policy_id).learns:
+            self.blocked[policy_id] = "fixed"
+            return False
         sp_in = self.inserted.get((policy_id, "sp"), 0)
         xp_in = self.inserted.get((policy_id, "xp"), 0)
         sp_now = sp_in - self.warm_offset.get((policy_id, "sp"), 0)
@@ -325,8 +384,8 @@ class Coordinator:
             return False
         if policy_id == self.br:
             ratio = self.flow.br_updates_per_member_update
-            slowest = min(self.updates[i] for i in range(self.pop.n_members))
-            if ratio > 0 and self.updates[policy_id] + 1 > ratio * slowest + 1:
+            slowest = self._slowest_member()
+            if ratio > 0 and slowest is not None and self.updates[policy_id] + 1 > ratio * slowest + 1:
                 self.blocked[policy_id] = "br_ratio"
                 return False
             stale = self.member_staleness()
@@ -364,8 +423,8 @@ class Coordinator:
             room = int((spi * self._inserted(policy_id) - self._committed(policy_id)) // (spb + xpb))
             cap = min(cap, room)
         ratio = self.flow.br_updates_per_member_update
-        if policy_id == self.br and ratio > 0:
-            slowest = min(self.updates[i] for i in range(self.pop.n_members))
+        slowest = self._slowest_member()
+        if policy_id == self.br and ratio > 0 and slowest is not None:
             room = int(ratio * slowest + 1 - self.updates[policy_id] - self.in_flight[policy_id])
             cap = min(cap, room)
         return max(cap, 0)

@@ -18,8 +18,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from pbt.base.core import Learner, Replay, Snapshot, Store
-from pbt.builder import sample_key
+from pbt.base.core import Learner, Replay, Snapshot, Store, sample_key
 from pbt.evaluation import Evaluator
 from pbt.pool_config import PoolConfig
 
@@ -165,22 +164,41 @@ class PolicyTrainer:
         return TrainResult(self.policy_id, self.learner.num_updates, done, sampled, published,
                            scalar_extras(extras), time.perf_counter() - t0, events)
 
-    def _guard_check(self, extras: dict[str, Any], events: list[str]) -> bool:
-        """The repairing guard's check when one is due (docs/design.md §11): evaluate the
-        weights, let the learner keep or restore; its scalars into `extras`. True: restored."""
+    def finish(self) -> TrainResult:
+        """The end of the run, before the final checkpoint and evaluation (`RunnerBase.finish`
+        calls it once per learner, in both runtimes): the repairing guard's final check (docs/design.md §11;
+        no patience: an armed member below its floor is restored now), then a snapshot of the
+        weights the run ends with. A restore here is published as a version never used before
+        (the update count's may already hold the broken weights, and the store keeps a version
+        only once), so the final evaluation and checkpoint see the restored weights."""
+        t0 = time.perf_counter()
+        extras: dict[str, Any] = {}
+        events: list[str] = []
+        if self._guard_check(extras, events, final=True):
+            self.version_offset += 1
+        published = self.publish()
+        return TrainResult(self.policy_id, self.learner.num_updates, 0, 0, published,
+                           scalar_extras(extras), time.perf_counter() - t0, events)
+
+    def _guard_check(self, extras: dict[str, Any], events: list[str], final: bool = False) -> bool:
+        """The repairing guard's check when one is due (docs/design.md §11), or with `final`
+        the run's last check when it has work to do: evaluate the weights, let the learner keep
+        or restore; its scalars into `extras`. True: restored."""
         learner: Any = self.learner  # an R2D2Learner with guard mode 'restore'
-        if self.guard_eval is None or not learner.guard_due():
+        if self.guard_eval is None or not (learner.guard_final_due() if final
+                                           else learner.guard_due()):
             return False
         t0 = time.perf_counter()
         estimate = self.guard_eval(learner.snapshot().weights)
         self.guard_eval_s += time.perf_counter() - t0
-        g = learner.guard_check(estimate)
+        g = learner.guard_check(estimate, final=final)
         restored = bool(g.pop("restored"))
         lost = int(g.pop("updates_lost_now"))
         extras.update(g, guard_eval_s=self.guard_eval_s)
         if restored:
             events.append(f"guard: restored the last good snapshot at update {learner.num_updates}"
-                          f" (greedy SP {estimate:.2f} < floor {g['guard_reference']:.2f}; "
-                          f"{lost} updates undone; restore {int(g['guard_restores'])}, alpha now "
-                          f"{g['alpha_eff']:.4g})")
+                          f"{' (final check)' if final else ''} (greedy SP {estimate:.2f} < floor "
+                          f"{g['guard_reference']:.2f}; {lost} updates undone; restore "
+                          f"{int(g['guard_restores'])}, alpha now {g['guard_alpha']:.4g}, ramped "
+                          f"in over {learner.restorer.cfg.ramp_updates} updates)")
         return restored

@@ -307,7 +307,8 @@ class PrioritizedEpisodeReplay:
 
     # ------------------------------------------------------------------ add
 
-    def _check_episode(self, ep: Episode) -> tuple[int, int, int, int]:
+    def _check_episode(self, ep: Episode, held: tuple[int, int, int, int] | None = None
+                       ) -> tuple[int, int, int, int]:
         if not isinstance(ep, Episode):
             raise TypeError(f"add: episode must be a pbt.base.core.Episode, got {type(ep).__name__}")
         for spec in STEP_SPECS:
@@ -334,9 +335,10 @@ class PrioritizedEpisodeReplay:
             raise ValueError(f"add: Episode.acting must hold seats 0/1, got values {np.unique(ep.acting)}")
         check_binary_obs(ep.obs, f"add: Episode.obs (worker {ep.worker}, policies {tuple(ep.policy_ids)})")
         dims = (ep.obs.shape[2], ep.legal.shape[2], ep.aux.shape[2], cp.shape[1])
-        if self._dims is not None and dims != self._dims:
+        held = self._dims if held is None else held  # add_many: the dims of its earlier episodes
+        if held is not None and dims != held:
             raise ValueError(f"add: episode has (obs D, actions A, hand H, colours C) = {dims}, "
-                             f"the buffer holds {self._dims}")
+                             f"the buffer holds {held}")
         if self.kind is not None and ep.kind != self.kind:
             raise ValueError(f"add: this is a {self.kind!r} buffer, got a {ep.kind!r} episode")
         if self.owner is not None and self.owner not in tuple(ep.policy_ids):
@@ -358,18 +360,8 @@ class PrioritizedEpisodeReplay:
         else:
             raw = float(_check_raw_priorities([priority], 1, "add: priority")[0])
             self._max_priority = max(self._max_priority, raw)
-        do_copy = self.cfg.copy_on_add if copy is None else copy
-        copies = ({f.name: getattr(episode, f.name).copy() for f in EPISODE_FIELDS if f.name != "obs"}
-                  if do_copy else {})
-        # Packed obs are a new array either way. Plain-int tuples, so a restored buffer
-        # holds equal records.
-        episode = dataclasses.replace(
-            episode, **copies, obs=pack_obs(episode.obs),
-            policy_ids=(int(episode.policy_ids[0]), int(episode.policy_ids[1])),
-            policy_versions=(int(episode.policy_versions[0]), int(episode.policy_versions[1])),
-            score=int(episode.score), worker=int(episode.worker))
         slot = self._ptr
-        self._episodes[slot] = episode
+        self._episodes[slot] = self._record(episode, copy)
         self._generation[slot] += 1
         self._tree.set(np.array([slot]), np.array([(raw + self.cfg.priority_eps) ** self.cfg.alpha]))
         self._dims = dims
@@ -377,6 +369,49 @@ class PrioritizedEpisodeReplay:
         self._size = min(self._size + 1, self.cfg.capacity)
         self.num_added += 1
         return slot
+
+    def _record(self, episode: Episode, copy: bool | None) -> Episode:
+        """The stored form of a checked episode: obs bit-packed, the other arrays copied
+        (`copy`, None: `ReplayConfig.copy_on_add`)."""
+        do_copy = self.cfg.copy_on_add if copy is None else copy
+        copies = ({f.name: getattr(episode, f.name).copy() for f in EPISODE_FIELDS if f.name != "obs"}
+                  if do_copy else {})
+        # Packed obs are a new array either way. Plain-int tuples, so a restored buffer
+        # holds equal records.
+        return dataclasses.replace(
+            episode, **copies, obs=pack_obs(episode.obs),
+            policy_ids=(int(episode.policy_ids[0]), int(episode.policy_ids[1])),
+            policy_versions=(int(episode.policy_versions[0]), int(episode.policy_versions[1])),
+            score=int(episode.score), worker=int(episode.worker))
+
+    def add_many(self, episodes: list[Episode], *, copy: bool | None = None) -> np.ndarray:
+        """`add` of each episode in turn (no priorities given), with one sum-tree update for
+        all of them; returns the slots [E].
+
+        The buffer ends bit for bit as after ``for ep in episodes: add(ep, copy=copy)``: every
+        new episode gets the same raw priority (`add` without one leaves the running max as it
+        is), the slots follow one another (the last of repeated slots wins, as in `add`), and
+        the sum tree's internal nodes are each the same left + right of the same final leaves
+        (tests/test_replay_add_many.py). One difference: every episode is checked before any is
+        stored, so a bad one leaves the buffer unchanged.
+        """
+        E = len(episodes)
+        if E == 0:
+            return np.zeros(0, np.int64)
+        dims = self._dims
+        for ep in episodes:
+            dims = self._check_episode(ep, dims)
+        raw = self._max_priority if self.cfg.insert_with_max_priority else self.cfg.initial_priority
+        slots = (self._ptr + np.arange(E)) % self.cfg.capacity
+        for slot, ep in zip(slots.tolist(), episodes, strict=True):
+            self._episodes[slot] = self._record(ep, copy)
+        np.add.at(self._generation, slots, 1)
+        self._tree.set(slots, np.full(E, (raw + self.cfg.priority_eps) ** self.cfg.alpha))
+        self._dims = dims
+        self._ptr = int((self._ptr + E) % self.cfg.capacity)
+        self._size = min(self._size + E, self.cfg.capacity)
+        self.num_added += E
+        return slots
 
     def add_batch(self, batch: EpisodeBatch, *, copy: bool = True) -> np.ndarray:
         """Store every episode of a packed batch (checked once, as a whole); returns the slots.

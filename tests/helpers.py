@@ -17,6 +17,13 @@ from pbt.pool_config import PoolConfig
 from pbt.schedule import Coordinator
 from pbt.snapshots import SnapshotStore
 
+SMOKE = Path(__file__).resolve().parent.parent / "configs" / "smoke.yaml"
+# configs/smoke.yaml made fast for serial runs through the CLI: one loop iteration plays
+# 2 workers x 8 games x 25 steps = 400 env steps. The `serial_smoke_run` fixture
+# (tests/conftest.py) is one such run of 2400 steps.
+SERIAL_FAST = ["runtime=serial", "eval.games=8", "eval.every_env_steps=0", "rollout.games_per_worker=8",
+               "rollout.steps_per_call=25", "checkpoint.every_s=0"]
+
 
 def make_episode(T: int, obs_dim: int = 12, num_actions: int = 7, hand_size: int = 5,
                  colours: int = 5, policy_ids: tuple[int, int] = (0, 0),

@@ -634,7 +634,9 @@ def test_pruning_waits_for_a_new_checkpoint_that_verifies(tmp_path, monkeypatch)
     first = write(tmp_path, "a")
     writer = CheckpointWriter(tmp_path, keep=1, log=lines.append)
     real = ckpt_mod.checkpoint_problem
-    monkeypatch.setattr(ckpt_mod, "checkpoint_problem",
+    import pbt.checkpoint_write  # the writer's own binding: it asks before pruning
+
+    monkeypatch.setattr(pbt.checkpoint_write, "checkpoint_problem",
                         lambda c, hashes=True: "checkpoint x: lost" if c.name == "ckpt-b" else real(c, hashes))
     with writer.begin("b") as stage:
         stage.save_state("s", {})
@@ -728,3 +730,18 @@ def test_run_dir_lock_between_processes(tmp_path):
     # the dead holder's lock went with it (its file stays, holding a stale pid)
     assert ckpt_mod.run_dir_holder(tmp_path) is None
     ckpt_mod.RunDirLock(tmp_path).release()
+
+
+def test_pbt_checkpoint_re_exports_every_public_name_of_its_modules():
+    import importlib
+
+    parts = ("format", "write", "read", "lock")
+    for part in parts:
+        module = importlib.import_module(f"pbt.checkpoint_{part}")
+        own = [name for name, value in vars(module).items() if not name.startswith("_")
+               and getattr(value, "__module__", module.__name__) == module.__name__
+               and not isinstance(value, type(importlib))]
+        missing = [name for name in own if getattr(ckpt_mod, name, None) is not getattr(module, name)]
+        assert own and not missing, (part, missing)
+    assert {"CheckpointWriter", "open_checkpoint", "resume_checkpoint", "RunDirLock",
+            "latest_checkpoint", "CheckpointError"} <= set(ckpt_mod.__all__)

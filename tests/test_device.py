@@ -215,6 +215,39 @@ def test_play_pairs_on_a_device_matches_cpu(device):
             assert np.array_equal(ref[pair].scores, got[pair].scores)
 
 
+@pytest.mark.parametrize("rollout_device", ["cpu", "auto"])
+def test_both_runtimes_evaluate_on_the_workers_device(monkeypatch, rollout_device):
+    """One evaluation call (`pbt.runner.play_evaluation`) for both runtimes, given
+    `rollout.device`; the Ray task reserves a worker's GPU share when the workers act on one."""
+    pytest.importorskip("ray")
+    from pbt import ray_runtime, runner
+
+    cfg = load_config(PoolConfig, PAPER, overrides=[f"rollout.device={rollout_device}",
+                                                    "ray.worker_num_gpus=0.25"])
+    seen: list = []
+
+    def fake_report(*args, device="missing", **kw):
+        seen.append(device)
+        return {}, {}
+
+    monkeypatch.setattr(runner, "evaluation_report", fake_report)
+    serial = types.SimpleNamespace(cfg=cfg, store=types.SimpleNamespace(get=dict))
+    runner.SerialRunner.evaluation(serial)  # type: ignore[arg-type]
+    ray_runtime._remote_eval._function(cfg, {})  # the task's body, called in this process
+    assert seen == [rollout_device, rollout_device]
+    asked: dict = {}
+    monkeypatch.setattr(ray_runtime, "_remote_eval", types.SimpleNamespace(
+        options=lambda **kw: asked.update(kw) or types.SimpleNamespace(remote=lambda *a: "ref")))
+    ray_side = types.SimpleNamespace(demand=Demand.of(cfg), _cfg_ref=None, _weights=dict)
+    assert ray_runtime.RayRunner._eval_task(ray_side) == "ref"  # type: ignore[arg-type]
+    share = 0.25 if rollout_device != "cpu" else 0.0
+    assert asked == {"num_cpus": 0, "num_gpus": share}
+    # ... and the placement counts that share once (one evaluation at a time)
+    assert Demand.of(cfg).gpus == pytest.approx(4 * 1 + 40 * 0.25 + share)
+    if share:
+        assert Demand.of(cfg).describe().endswith("(4 learners x 1 + 40 workers x 0.25 + evaluation 0.25)")
+
+
 def test_evaluate_cli_takes_a_device():
     args = evaluate.parse_args(["--method", "m", "a", "b"])
     assert args.device == "cpu"
@@ -460,3 +493,22 @@ def test_cuda_update_and_acting_step_sync_once():
         "runtime=serial", "rollout.games_per_worker=8", "rollout.device=cuda"]))
     worker.run(3)
     assert sync_warnings(lambda: worker.run(5)) == 5
+
+
+DEVICE_STRINGS = ["cpu", "cuda", "cuda:0", "cuda:12", "cpu:0", "gpu0", "cuda:x", "cuda:-1", "CUDA",
+                  "mps", "meta", "", "cuda:", "cuda:01", " cuda", "cuda :0"]
+
+
+@pytest.mark.parametrize("device", DEVICE_STRINGS)
+def test_learner_device_check_without_torch_agrees_with_torch(device):
+    # agents/config.py checks the string without importing torch; the reference is torch itself
+    try:
+        torch_ok = torch.device(device).type in ("cpu", "cuda")
+    except (RuntimeError, TypeError, ValueError):
+        torch_ok = False
+    try:
+        LearnerConfig(device=device)
+        ours = True
+    except ConfigError:
+        ours = False
+    assert ours == torch_ok

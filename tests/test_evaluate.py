@@ -434,6 +434,30 @@ def test_bad_inputs(runs, tmp_path, capsys):
         evaluate.parse_args(["--method", "only_a_name"])
 
 
+def test_games_and_batch_are_refused_past_the_memory_bound(runs, tmp_path, capsys, monkeypatch):
+    method = report.load_method("m", [runs["pool_a"]], "auto")  # its BR alone: one SP pairing
+    assert len(method.agents) == 1
+    obs_dim = env_of().obs_dim
+    # 64 parallel games x (1000 B of moves + 2 x obs_dim B of obs) + 100 games x 1 pairing x 17 B
+    need = 64 * (1000 + 2 * obs_dim) + 100 * 17
+    evaluate.check_memory([method], 0, games=100, batch=64, available=need)  # fits exactly
+    with pytest.raises(evaluate.InputError, match=r"--games 100 / --batch 64: needs at least"):
+        evaluate.check_memory([method], 0, games=100, batch=64, available=need - 1)
+    # a --batch above --games plays --games in parallel; one HLE partner adds 2 pairings
+    evaluate.check_memory([method], 0, games=10, batch=10**9, available=10 * (1000 + 2 * obs_dim) + 170)
+    with pytest.raises(evaluate.InputError):
+        evaluate.check_memory([method], 1, games=10, batch=10, available=10 * (1000 + 2 * obs_dim) + 170)
+    # through the command line: one line, before any game (10^15 games kept: ~15,000 TiB)
+    out = tmp_path / "out"
+    code = evaluate.main(["--method", "m", str(runs["pool_a"]), "--games", str(10**15), "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--batch 256: needs at least" in err[0]
+    assert not out.exists() or not any(out.iterdir())
+    monkeypatch.setattr(evaluate, "available_memory_bytes", lambda: 1000)
+    assert evaluate.main(["--method", "m", str(runs["pool_a"]), "--games", "2", "--out", str(out)]) == 2
+    assert "this machine has 0.0 GiB available" in capsys.readouterr().err
+
+
 @pytest.mark.ray
 def test_ray_path_matches_in_process(runs, tmp_path, capsys):
     ray = pytest.importorskip("ray")

@@ -12,9 +12,20 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_learner import N_MEMBERS, NET, A, D, H, batch, episodes, member_snapshots, params
+from test_learner import (
+    N_MEMBERS,
+    NET,
+    TRAJEDI_KEYS,
+    A,
+    D,
+    H,
+    batch,
+    episodes,
+    member_snapshots,
+    params,
+)
 
-from agents.guard import RewardGuard, TrajediGuardConfig
+from agents.guard import RestoreGuard, RewardGuard, TrajediGuardConfig
 from agents.learner import LearnerConfig, R2D2Learner, TrajediConfig, sp_return
 from agents.tabular import (
     TableSpec,
@@ -93,6 +104,28 @@ def test_fixed_scale_normalises_the_slack():
     s = [guard.update(x) for x in XS[:3]][-1]
     assert s.slack == pytest.approx((3.5 - 4.5) / 10)  # step 3 with scale 10
     assert s.lam == pytest.approx(0.05)
+
+
+def test_negative_reference_lowers_the_threshold_by_tolerance_times_abs_ref():
+    # rewards below 0 (e.g. a penalised game): c = ref - 0.1 |ref| lies BELOW ref; the naive
+    # (1 - tolerance) ref = -3.6 would lie above it and call the first step a violation.
+    # step  x    est    ref   c     slack                       lam                    weight
+    #  1   -4   -4     -4    -4.4  (-4 + 4.4)/4 = 0.1           max(0, -0.05) = 0      2
+    #  2   -6   -5     -4    -4.4  (-5 + 4.4)/4 = -0.15         0 + 0.075 = 0.075      2/1.075
+    #  3   -4.4 -4.7   -4    -4.4  (-4.7 + 4.4)/4 = -0.075      0.075 + 0.0375 = 0.1125 2/1.1125
+    guard = RewardGuard(dataclasses.replace(CFG, warmup_updates=0), alpha=2.0)
+    hand = [(-4.0, -4.0, 0.1, 0.0, 2.0), (-5.0, -4.0, -0.15, 0.075, 2 / 1.075),
+            (-4.7, -4.0, -0.075, 0.1125, 2 / 1.1125)]
+    for x, expected in zip([-4.0, -6.0, -4.4], hand, strict=True):
+        s = guard.update(x)
+        assert (s.estimate, s.reference, s.slack, s.lam, s.weight) == \
+            pytest.approx(expected, rel=1e-12, abs=1e-12)
+    # the restore guard's 'best_eval' floor uses the same rule: best -4 gives floor -4.4
+    restore = RestoreGuard(TrajediGuardConfig(mode="restore", floor="best_eval", tolerance=0.1),
+                           alpha=1.0)
+    restore.check(-4.0, num_updates=1)
+    assert restore.floor() == pytest.approx(-4.4, rel=1e-12)
+    assert restore.check(-4.3, num_updates=2).keep  # -4.3 >= -4.4 (the naive floor -3.6 fails it)
 
 
 def test_array_guard_is_independent_scalar_guards():
@@ -260,6 +293,20 @@ def test_guard_extras_reach_per_member_tensorboard_tags():
     scalars = metrics.scalars(coord)
     for key in ("alpha_eff", "guard_slack", "guard_lambda", "guard_reference", "guard_estimate"):
         assert scalars[f"trajedi/{key}/member1"] == out[key]
+
+
+def test_every_surrogate_statistic_reaches_a_trajedi_tensorboard_tag():
+    # jsd_tangent and is_clipped_frac included (they once fell through to learner/<key>/<p>)
+    cfg = load_config(PoolConfig, "configs/smoke.yaml")
+    pop = cfg.population
+    coord = Coordinator(pop, cfg.flow, cfg.learner.batch_size, cfg.xp_batch_size)
+    metrics = RunMetrics(pop.n_members, pop.policy_ids, pop.br)
+    out = plain_learner(alpha=0.5).update(batch(episodes(56)), None, member_snapshots())
+    metrics.on_update(1, {k: v for k, v in out.items() if not k.endswith("priorities")})
+    scalars = metrics.scalars(coord)
+    for key in TRAJEDI_KEYS:
+        assert scalars[f"trajedi/{key}/member1"] == out[key], key
+    assert not [t for t in scalars if t.startswith("learner/") and t.split("/")[1] in TRAJEDI_KEYS]
 
 
 # ------------------------------------------------------------------ the tabular toys

@@ -1,13 +1,17 @@
 """The repairing guard (`learner.trajedi.guard.mode: restore`, agents/guard.py `RestoreGuard`,
 docs/design.md §11): the rule against sequences of evaluations worked by hand, the learner's
 keep / restore of networks and optimiser, its checkpoint state, the trainer's greedy evaluation
-and publishing, and a short serial run in which a forced break triggers a restore."""
+and publishing, and a short serial run in which a forced break triggers a restore; the weight's
+ramp after arming and restores (by hand, and across a resume), and the final check at the end
+of a run (by hand, in a serial run, and in a slow Ray run)."""
 
 from __future__ import annotations
 
 import dataclasses
 import io
 import math
+import shutil
+import tempfile
 
 import pytest
 import torch
@@ -25,7 +29,8 @@ from pbt.trainer import greedy_sp_eval
 
 # ------------------------------------------------------------------ the rule, by hand
 #
-# floor 'fixed' at 5, patience 2, alpha 1, alpha_cut 0.5, a check every 10 updates.
+# floor 'fixed' at 5, patience 2, alpha 1, alpha_cut 0.5, a check every 10 updates, no ramp
+# (ramp_updates 0: the weight is the full one from the update after arming / a restore).
 # met = E >= floor; below counts the checks in a row under it; a restore needs armed (some
 # check met the floor) and below >= patience, then below <- 0; lost = update - the later of
 # the good update and the last restore (an update undone twice is lost once).
@@ -43,7 +48,7 @@ from pbt.trainer import greedy_sp_eval
 # 10    100     2.0  no   2->0   yes    yes      20    2         40            0.25    60
 # 11    110     6.5  yes  0      yes    -        0     2         40            0.25    110
 FIXED = TrajediGuardConfig(mode="restore", floor="fixed", floor_value=5.0, check_every=10,
-                           patience=2, alpha_cut=0.5)
+                           patience=2, alpha_cut=0.5, ramp_updates=0)
 FIXED_ROWS = [  # (update, E, keep, restore, lost, restores, updates_lost, weight, below, good)
     (10, 3.0, False, False, 0, 0, 0, 0.0, 1, -1),
     (20, 4.0, False, False, 0, 0, 0, 0.0, 2, -1),
@@ -58,7 +63,7 @@ FIXED_ROWS = [  # (update, E, keep, restore, lost, restores, updates_lost, weigh
     (110, 6.5, True, False, 0, 2, 40, 0.25, 0, 110),
 ]
 
-# floor 'best_eval', tolerance 0.1, patience 1, alpha 2, alpha_cut 0.5: the floor is
+# floor 'best_eval', tolerance 0.1, patience 1, alpha 2, alpha_cut 0.5, no ramp: the floor is
 # best - 0.1 |best| over the checks before this one (none at the first: met).
 #
 # check update  E     best before  floor   met  restore  lost  restores  weight
@@ -68,7 +73,7 @@ FIXED_ROWS = [  # (update, E, keep, restore, lost, restores, updates_lost, weigh
 #  4     40     3.7   4.0          3.6     yes  -        0     1         1
 #  5     50    -1.0   4.0          3.6     no   yes      10    2         0.5
 BEST = TrajediGuardConfig(mode="restore", floor="best_eval", tolerance=0.1, check_every=10,
-                          patience=1, alpha_cut=0.5)
+                          patience=1, alpha_cut=0.5, ramp_updates=0)
 BEST_ROWS = [  # (update, E, floor, keep, restore, lost, restores, weight)
     (10, 2.0, math.nan, True, False, 0, 0, 2.0),
     (20, 4.0, 1.8, True, False, 0, 0, 2.0),
@@ -138,6 +143,109 @@ def test_config_checks_name_the_key(overrides, message):
         RewardGuard(FIXED, alpha=1.0)
     with pytest.raises(ValueError, match="needs mode 'restore'"):
         RestoreGuard(TrajediGuardConfig(mode="lagrange"), alpha=1.0)
+
+
+# ------------------------------------------------------------- the ramp, by hand
+#
+# floor 'fixed' at 5, patience 2, alpha 2, alpha_cut 0.5, a check every 10 updates, ramp 4.
+# The weight of update v is full x min(1, (v - u0) / 4), full = alpha x alpha_cut^restores once
+# armed (0 before), u0 = the update of the arming check or of the last restore.
+#
+# check update  E    what           u0   weights of the updates after it
+#  1     10     3.0  below, unarmed  -    11-20: 0
+#  2     20     6.0  arms            20   21: 0.5, 22: 1.0, 23: 1.5, 24-30: 2.0
+#  3     30     7.0  met (no reramp) 20   31-40: 2.0
+#  4     40     1.0  below 1         20   41-50: 2.0
+#  5     50     1.0  below 2: restore 50  51: 0.25, 52: 0.5, 53: 0.75, 54-60: 1.0
+#  6     60     6.0  met             50   61-62: 1.0
+RAMP = dataclasses.replace(FIXED, ramp_updates=4)
+RAMP_EVALS = {10: 3.0, 20: 6.0, 30: 7.0, 40: 1.0, 50: 1.0, 60: 6.0}
+RAMP_WEIGHTS = ([0.0] * 20 + [0.5, 1.0, 1.5] + [2.0] * 27 + [0.25, 0.5, 0.75] + [1.0] * 9)  # updates 1-62
+
+
+def run_ramp(g: RestoreGuard, updates: range) -> list[float]:
+    """The weight of each update in `updates`, checking after each update a check is due at."""
+    weights = []
+    for v in updates:
+        weights.append(g.weight_at(v))  # the weight update v trains with
+        if g.due(v):
+            g.check(RAMP_EVALS[v], v)
+    return weights
+
+
+def test_ramp_matches_the_hand_worked_weights():
+    g = RestoreGuard(RAMP, alpha=2.0)
+    assert run_ramp(g, range(1, 63)) == RAMP_WEIGHTS
+    assert (g.restores, g.ramp_from, g.weight) == (1, 50, 1.0)
+    # ramp 0 is the old jump: the full weight from the update after arming
+    jump = RestoreGuard(FIXED, alpha=2.0)
+    assert run_ramp(jump, range(1, 63)) == [0.0] * 20 + [2.0] * 30 + [1.0] * 12
+    # a restore during a ramp starts it again from 0 (ramp 100: 20-update-old ramp at 40)
+    slow = RestoreGuard(dataclasses.replace(FIXED, ramp_updates=100, patience=1), alpha=2.0)
+    slow.check(6.0, 20)
+    assert slow.weight_at(40) == pytest.approx(2.0 * 20 / 100, rel=1e-15)
+    assert slow.check(1.0, 40).restore and slow.weight_at(41) == pytest.approx(0.01, rel=1e-12)
+
+
+def test_resume_mid_ramp_gives_the_same_weights():
+    a = RestoreGuard(RAMP, alpha=2.0)
+    head = run_ramp(a, range(1, 23))  # stop after update 22: half-way up the first ramp
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = RestoreGuard(RAMP, alpha=2.0)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    assert head + run_ramp(b, range(23, 63)) == RAMP_WEIGHTS
+    assert run_ramp(a, range(23, 63)) == RAMP_WEIGHTS[22:]
+    # a state saved before the ramp existed: its ramp counts as long done
+    old = {k: v for k, v in b.state_dict().items() if k not in ("ramp_from", "last_check")}
+    c = RestoreGuard(RAMP, alpha=2.0)
+    c.load_state_dict(old)
+    assert c.weight_at(100) == c.weight == 1.0 and c.last_check == -1
+
+
+def test_final_check_restores_without_patience():
+    # patience 2: one check below the floor at update 30 does not restore; the run ends there,
+    # and the final check (the same weights, evaluated again) restores at once
+    g = RestoreGuard(FIXED, alpha=1.0)
+    g.check(6.0, 10)
+    assert not g.final_due(10)  # checked at this update and met: nothing left to see
+    assert g.final_due(12)  # updates since the last check: unseen weights
+    assert not g.check(1.0, 30).restore and g.below == 1
+    assert g.final_due(30)
+    d = g.check(1.0, 30, final=True)
+    assert (d.restore, d.lost, d.restores, g.below, g.ramp_from) == (True, 20, 1, 0, 30)
+    assert not g.final_due(30)  # restored at this update: the restored weights met the floor
+    # an unarmed member below the floor has nothing to restore, final or not
+    u = RestoreGuard(FIXED, alpha=1.0)
+    assert u.final_due(5) and not u.check(1.0, 5, final=True).restore
+    assert not u.final_due(5) and u.weight == 0.0
+    # a final check that meets the floor keeps the weights
+    k = RestoreGuard(FIXED, alpha=1.0)
+    k.check(6.0, 10)
+    d = k.check(5.5, 17, final=True)
+    assert d.keep and not d.restore and k.good_update == 17
+
+
+@pytest.mark.parametrize("value, message", [
+    (-1, "ramp_updates: must be an int >= 0, got -1"),
+    (2.5, "ramp_updates: must be an int >= 0, got 2.5"),
+    (True, "ramp_updates: must be an int >= 0, got True"),
+])
+def test_bad_ramp_updates_is_one_line_naming_the_key(value, message):
+    with pytest.raises(ConfigError) as err:
+        TrajediGuardConfig(mode="restore", floor_value=5.0, ramp_updates=value)
+    assert str(err.value).startswith(message) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("value", ["-3", "2.5", "many"])
+def test_bad_ramp_updates_from_the_command_line(value):
+    with pytest.raises(ConfigError) as err:
+        load_config(PoolConfig, "configs/zsc/trajedi.yaml", [
+            "learner.trajedi.guard.mode=restore", "learner.trajedi.guard.floor_value=6",
+            f"learner.trajedi.guard.ramp_updates={value}"])
+    msg = str(err.value)
+    assert msg.startswith("learner.trajedi.guard.ramp_updates: ") and "\n" not in msg, msg
 
 
 # ------------------------------------------------------------------------ the learner
@@ -217,6 +325,28 @@ def test_restore_guard_state_with_the_good_snapshot_resumes_exactly():
         plain.guard_check(1.0)
 
 
+def test_learner_trains_with_the_ramped_weight_and_resumes_mid_ramp():
+    """alpha 0.5, ramp 4: armed after update 1, updates 2, 3, 4, 5, 6 use 0.125, 0.25, 0.375,
+    0.5, 0.5; a learner resumed from the state after update 3 continues the same sequence and
+    the same losses."""
+    snaps = member_snapshots()
+    a = restoring_learner(ramp_updates=4)
+    assert a.update(batch(episodes(220)), None, snaps)["alpha_eff"] == 0.0
+    assert a.guard_check(6.0)["alpha_eff"] == 0.125  # the weight of the next update
+    seen = [a.update(batch(episodes(221 + k)), None, snaps)["alpha_eff"] for k in range(2)]
+    assert seen == [0.125, 0.25]
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = restoring_learner(seed=7, ramp_updates=4)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    for k in range(3):
+        sp = batch(episodes(230 + k))
+        oa, ob = a.update(sp, None, snaps), b.update(sp, None, snaps)
+        assert oa["alpha_eff"] == ob["alpha_eff"] == [0.375, 0.5, 0.5][k]
+        assert oa["loss"] == ob["loss"] and ob["guard_alpha"] == 0.5
+
+
 # ------------------------------------------------------------------ the trainer and a run
 
 
@@ -266,8 +396,8 @@ def test_forced_break_triggers_a_restore_in_a_serial_run(tmp_path):
 
     orig_check = lrn.guard_check
 
-    def check_then_break(estimate):
-        out = orig_check(estimate)
+    def check_then_break(estimate, final=False):
+        out = orig_check(estimate, final)
         if len(seen) == 1:
             with torch.no_grad():
                 for p in lrn.net.parameters():
@@ -304,10 +434,133 @@ def test_forced_break_triggers_a_restore_in_a_serial_run(tmp_path):
     tb = runner.metrics.scalars(runner.coord)
     assert tb["learner/guard_restores/member0"] == lrn.restorer.restores
     assert tb["trajedi/guard_reference/member0"] == 5.0 and tb["trajedi/guard_estimate/member0"] == 0.0
-    assert tb["trajedi/alpha_eff/member0"] == lrn.restorer.weight
+    # the weight in use ramps in again after the restore (default ramp_updates); the full one
+    assert tb["trajedi/alpha_eff/member0"] == lrn.restorer.weight_at(lrn.num_updates + 1) > 0.0
+    assert tb["learner/guard_alpha/member0"] == lrn.restorer.weight
     # member 1 (no break, real evaluations) has its own guard state
     assert runner.learners[1].restorer is not None
     state = open_checkpoint(summary.checkpoint).load_state("learner_0")
     good = state["restore_guard"]["good"]
     assert all(torch.equal(good["net"][n], kept[n]) for n in kept)
     assert state["restore_guard"]["restores"] == lrn.restorer.restores
+
+
+def test_final_check_restores_a_broken_member_before_the_final_evaluation(tmp_path):
+    """Member 0 meets the floor at its first check; after it every evaluation is below the
+    floor, but patience is too long for a restore during the run. The run's end makes the
+    final check: the member is restored to the first check's snapshot at once, and those
+    weights are what the final evaluation plays, the final checkpoint holds and the store
+    publishes (under a version never used before)."""
+    cfg = signal_cfg("budget.total_env_steps=400", "learner.trajedi.guard.patience=1000")
+    lines: list[str] = []
+    runner = SerialRunner(cfg, tmp_path / "run", log=lines.append)
+    trainer, lrn = runner.trainers[0], runner.learners[0]
+    kept: dict[str, torch.Tensor] = {}
+    finals: list[bool] = []
+
+    def scripted(weights):
+        if not kept:  # the first check: met, kept
+            kept.update({n: v.clone() for n, v in weights.items()})
+            return 9.0
+        return 0.0
+
+    orig_check = lrn.guard_check
+
+    def record(estimate, final=False):
+        finals.append(final)
+        return orig_check(estimate, final)
+
+    evaluated: list[dict] = []  # the snapshots each run evaluation plays (the store's latest)
+    orig_eval = runner.evaluation
+
+    def capture():
+        evaluated.append(runner.store.get())
+        return orig_eval()
+
+    trainer.guard_eval = scripted
+    lrn.guard_check = record  # type: ignore[method-assign]
+    runner.evaluation = capture  # type: ignore[method-assign]
+    summary = runner.run()
+    r = lrn.restorer
+    assert r is not None and len(finals) >= 3 and finals[-1] and not any(finals[:-1]), finals
+    assert (r.restores, r.last_restore, r.below) == (1, lrn.num_updates, 0)
+    assert r.updates_lost == lrn.num_updates - r.good_update
+    events = [m for m in lines if "guard: restored" in m]
+    assert len(events) == 1 and events[0].startswith(
+        f"member0: guard: restored the last good snapshot at update {lrn.num_updates} (final check)")
+    same = lambda w: all(torch.equal(w[n], kept[n]) for n in kept)  # noqa: E731
+    assert same(dict(lrn.net.state_dict()))
+    final_snap = evaluated[-1][0]  # the final evaluation played the restored weights
+    assert same(final_snap.weights) and final_snap.version == lrn.num_updates + 1
+    assert runner.store.versions()[0] == lrn.num_updates + 1
+    ckpt = open_checkpoint(summary.checkpoint)
+    assert ckpt.meta["final"]
+    state = ckpt.load_state("learner_0")
+    assert same(state["net"]) and state["restore_guard"]["restores"] == 1
+    store = ckpt.load_state("store")
+    assert int(store["0"]["version"]) == lrn.num_updates + 1 and same(store["0"]["weights"])
+    tb = runner.metrics.scalars(runner.coord)
+    assert tb["learner/guard_restores/member0"] == 1.0
+    # member 1 (real evaluations, floor 5 on an untrained game) had its final check too
+    r1 = runner.learners[1].restorer
+    assert r1 is not None and r1.last_check == runner.learners[1].num_updates
+    # a resumed run publishes past the restore's version (member 1 published no extra one)
+    resumed = SerialRunner(cfg, tmp_path / "run", resume=tmp_path / "run", log=lines.append)
+    try:
+        assert resumed.trainers[0].snapshot().version == lrn.num_updates + 1
+        assert resumed.trainers[1].version_offset == 0
+        assert resumed.learners[0].restorer.final_due(lrn.num_updates) is False  # type: ignore[union-attr]
+    finally:
+        resumed.tb.close()
+        resumed.release()
+
+
+@pytest.mark.ray
+@pytest.mark.slow  # starts a local Ray: about a minute on 2 busy cores
+def test_final_check_restores_in_the_ray_runtime(tmp_path):
+    """The Ray runtime ends through the same `PolicyTrainer.finish` (in the learner actor).
+    The floor (100) is above any score of the game, so member 0 never arms by itself. Once
+    the budget is spent and the calls have drained, the test arms its guard by hand with a
+    recognisable good snapshot (zeroed weights), below the floor once, with patience 1000.
+    The final check must then restore it at once. The zeroed weights are what the store
+    publishes (version u + 1) and what the final checkpoint holds."""
+    ray = pytest.importorskip("ray")
+    from pbt.ray_runtime import RayRunner, _loopback_only
+
+    if ray.is_initialized():
+        pytest.skip("Ray already runs in this process")
+    cfg = signal_cfg("runtime=ray", "budget.total_env_steps=400", "eval.games=2",
+                     "learner.trajedi.guard.floor_value=100", "learner.trajedi.guard.patience=1000")
+
+    class Arming(RayRunner):
+        def finish_learners(self):
+            actor = self.learners[0]
+            state = ray.get(actor.state_dict.remote())
+            zeros = {k: torch.zeros_like(v) for k, v in state["net"].items()}
+            state["restore_guard"].update(armed=True, below=1, good_update=0, good={
+                "net": zeros, "target": state["target"], "opt": state["opt"]})
+            ray.get(actor.load_state_dict.remote(state))
+            return super().finish_learners()
+
+    temp = tempfile.mkdtemp(prefix="rg", dir="/tmp")  # short: Ray's socket paths must fit
+    try:
+        with _loopback_only():
+            ray.init(address="local", _node_ip_address="127.0.0.1", num_cpus=4,
+                     include_dashboard=False, _temp_dir=temp, log_to_driver=False)
+        lines: list[str] = []
+        summary = Arming(cfg, tmp_path / "run", log=lines.append).run()
+    finally:
+        ray.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
+    ckpt = open_checkpoint(summary.checkpoint)
+    state = ckpt.load_state("learner_0")
+    u = int(state["num_updates"])
+    assert u > 0 and state["restore_guard"]["restores"] == 1 and state["restore_guard"]["below"] == 0
+    assert all(not v.any() for v in state["net"].values())
+    store = ckpt.load_state("store")
+    assert int(store["0"]["version"]) == u + 1
+    assert all(not v.any() for v in store["0"]["weights"].values())
+    assert any(m.startswith(f"member0: guard: restored the last good snapshot at update {u} "
+                            "(final check)") for m in lines), lines
+    # member 1 is never armed (floor 100): checked at the end, nothing to restore
+    assert ckpt.load_state("learner_1")["restore_guard"]["restores"] == 0

@@ -253,6 +253,26 @@ def test_cuda_index_beyond_reserved_gpus_is_refused():
     preflight.check_devices(ok, address="auto")
 
 
+def test_cuda_learners_that_reserve_no_gpu_are_refused_up_front(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES", raising=False)
+    cfg = load_config(PoolConfig, REPO / "configs" / "hanabi_op_trajedi.yaml",
+                      overrides=["ray.learner_num_gpus=0"])
+    assert cfg.learner.device == "cuda"
+    with pytest.raises(ConfigError, match=r"^learner\.device: 'cuda', but learner actors reserve "
+                                          r"no GPU \(ray\.learner_num_gpus = 0\)"):
+        preflight.check_devices(cfg, address="auto")
+    # from the command line: one line, before a cluster is joined or anything is written
+    msg = refused(["--config", SMOKE, "--runtime", "ray", "--address", "127.0.0.1:1", "--logdir",
+                   tmp_path / "run", "--set", "learner.device=cuda"], capsys)
+    assert msg.startswith("error: learner.device: 'cuda', but learner actors reserve no GPU")
+    assert not (tmp_path / "run").exists()
+    # a learner on the CPU, or one that reserves a GPU, passes
+    preflight.check_devices(dataclasses.replace(cfg, learner=dataclasses.replace(
+        cfg.learner, device="cpu")), address="auto")
+    preflight.check_devices(load_config(PoolConfig, REPO / "configs" / "hanabi_op_trajedi.yaml"),
+                            address="auto")
+
+
 # ------------------------------------------------------------------ 5. memory
 
 def test_huge_games_per_worker_is_refused_before_allocating(tmp_path, capsys):

@@ -137,3 +137,40 @@ def test_the_checker_sees_a_cycle_and_an_upward_import(tmp_path):
     modules = {"envs.a": a, "pbt.runner": tmp_path / "runner.py", "pbt": tmp_path / "__init__.py"}
     deps = imports_of("envs.a", a, modules)
     assert deps == {"pbt.runner"} and layer("pbt.runner") > layer("envs.a")
+
+
+# ------------------------------------------------------------------ the config layer
+
+# Loading and checking a run's config must not need the implementation: no torch, and none
+# of the modules that train, act or evaluate (the configs they use live in torch-free modules:
+# agents/config.py, pbt/rollout_config.py, pbt/base/core.py's MAX_EVAL_SEED).
+CONFIG_LAYER = ("pbt.pool_config", "agents.config", "pbt.rollout_config", "pbt.base.config")
+IMPLEMENTATION = ("torch", "ray", "matplotlib", "agents.r2d2", "agents.learner", "agents.losses",
+                  "pbt.rollout", "pbt.evaluation", "pbt.policies", "pbt.analysis", "pbt.builder",
+                  "pbt.trainer", "pbt.runner", "pbt.ray_runtime", "pbt.checkpoint")
+
+
+def _loaded_by(module: str) -> set[str]:
+    """The top-level and project modules a fresh interpreter holds after importing `module`."""
+    import json
+    import subprocess
+    import sys
+
+    code = f"import json, sys; import {module}; print(json.dumps(sorted(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True, timeout=120)
+    return set(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def test_the_config_layer_imports_no_torch_and_no_implementation():
+    for module in CONFIG_LAYER:
+        loaded = _loaded_by(module)
+        bad = sorted(m for m in loaded for impl in IMPLEMENTATION
+                     if m == impl or m.startswith(impl + "."))
+        assert not bad, f"import {module} loads {bad}"
+
+
+def test_the_trainer_does_not_import_the_builder():
+    modules = project_modules()
+    deps = imports_of("pbt.trainer", modules["pbt.trainer"], modules)
+    assert "pbt.builder" not in deps, deps

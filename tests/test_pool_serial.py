@@ -8,14 +8,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import SERIAL_FAST
 
 from launch import hanabi_pool
 from pbt.checkpoint import latest_checkpoint, open_checkpoint
 from pbt.tb_logger import read_image_tags, read_scalars
 
 SMOKE = str(Path(__file__).resolve().parent.parent / "configs" / "smoke.yaml")
-FAST = ["runtime=serial", "eval.games=8", "eval.every_env_steps=0", "rollout.games_per_worker=8",
-        "rollout.steps_per_call=25", "checkpoint.every_s=0"]
+FAST = SERIAL_FAST
 
 # Tags every run must write (issue: per policy SP score, XP score with the BR per member and
 # mean, episode length, TD loss, aux loss and accuracy, JSD estimate, IS-weight stats, replay
@@ -40,11 +40,11 @@ def _run(logdir: Path, steps: int, *extra: str, resume: bool = False) -> int:
     return hanabi_pool.main(args)
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> Path:
-    logdir = tmp_path_factory.mktemp("serial") / "run"
-    assert _run(logdir, 2400) == 0
-    return logdir
+@pytest.fixture
+def trained(serial_smoke_run: Path) -> Path:
+    # `_run(logdir, 2400)`, made once for this module and test_resume_paths.py (conftest.py);
+    # the tests only read it or copy it
+    return serial_smoke_run
 
 
 def test_serial_run_writes_tags_and_checkpoint(trained: Path):

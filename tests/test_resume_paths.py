@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from helpers import SERIAL_FAST
 
 import pbt.metrics
 import pbt.runner
@@ -27,8 +28,7 @@ from pbt.runner import SerialRunner
 from pbt.schedule import Coordinator
 
 SMOKE = str(Path(__file__).resolve().parent.parent / "configs" / "smoke.yaml")
-FAST = ["runtime=serial", "eval.games=8", "eval.every_env_steps=0", "rollout.games_per_worker=8",
-        "rollout.steps_per_call=25", "checkpoint.every_s=0"]
+FAST = SERIAL_FAST
 
 
 def _cli(*args: str | Path) -> int:
@@ -51,11 +51,11 @@ def _tree(root: Path) -> dict[str, str]:
     return out
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> Path:
-    logdir = tmp_path_factory.mktemp("resume") / "run"
-    assert _cli("--config", SMOKE, "--logdir", logdir, *_sets(*FAST, "budget.total_env_steps=2400")) == 0
-    return logdir
+@pytest.fixture
+def trained(serial_smoke_run: Path) -> Path:
+    # `--config SMOKE --set FAST... --set budget.total_env_steps=2400`, made once for this module
+    # and test_pool_serial.py (conftest.py); tests get a copy (`run` below)
+    return serial_smoke_run
 
 
 @pytest.fixture

@@ -312,7 +312,7 @@ RAY_GET_EXEMPT = {
     "RayRunner._handle": "a ref that ray.wait returned ready",
     "Supervisor.dead": "refs that ray.wait returned ready",
 }
-RAY_DRIVER_FILES = ("ray_runtime.py", "supervisor.py")
+RAY_DRIVER_FILES = ("ray_runtime.py", "ray_actors.py", "supervisor.py")
 
 
 def _ray_gets(tree: ast.Module) -> list[tuple[str, int, bool]]:
@@ -346,7 +346,8 @@ def test_every_ray_get_of_the_driver_has_a_timeout():
     assert not missing, f"ray.get without timeout=: {missing}"
     # the walk finds what it should: the finish/rebuild calls are seen, with their timeouts
     seen = {where for where, _, timed in calls if timed}
-    assert {"RayRunner.finish", "Supervisor.rebuild_learner", "Supervisor.wait_restarted",
+    assert {"RayRunner.finish_learners", "RayRunner.evaluation", "RayRunner.summary",
+            "Supervisor.rebuild_learner", "Supervisor.wait_restarted",
             "RayRunner.learner_states", "RayRunner.store_state"} <= seen
     # every exemption still names a call that exists
     assert set(RAY_GET_EXEMPT) <= {where for where, _, _ in calls}

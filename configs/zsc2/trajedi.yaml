@@ -17,7 +17,10 @@ learner:
   target_sync: 100
   n_step: 3
   aux_weight: 0.0
-  temperature: 1.0
+  # 0.1, not 1: at 1 a member's softmax over rows worth 5 and 0 stays far from one-hot, and the
+  # TrajeDi push (scaled by 1/temperature) moved no greedy action up to alpha 10 (RESULTS.md,
+  # "Alpha pilot"); chosen on pilot seeds 100-103, disjoint from the study's 0-9.
+  temperature: 0.1
   trajedi:
     alpha: 2.0
     gamma: 0.5
@@ -25,7 +28,10 @@ learner:
     is_level: local
     is_clip: 1.0
     monitor: true
-    guard: {mode: lagrange, tolerance: 0.05, lr: 0.3, ema: 0.9, warmup_updates: 0}
+    # the repairing guard (agents/guard.py, docs/design.md §11): a member whose greedy SP falls
+    # below 4.5 (below the optimum 5, i.e. off every SP-optimal cell) for 2 checks is restored;
+    # the lagrange guard let members settle on cells worth 3 or 0 in the pilots
+    guard: {mode: restore, floor: fixed, floor_value: 4.5, alpha_cut: 0.5}
 xp_batch_size: 64
 # Uniform replay (alpha 0): with the default prioritised replay (alpha 0.9, beta 0.6) 3 of 5
 # independent pilot runs stalled at SP 0 (docs/matrix_env.md, "Pilot"); uniform, they train.

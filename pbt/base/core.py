@@ -45,7 +45,7 @@ and one `PolicyTrainer.train` step is::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Literal, Protocol, Sequence
+from typing import Any, Iterable, Literal, Protocol, Sequence, overload
 
 import numpy as np
 
@@ -398,6 +398,34 @@ class Batch:
     generations: np.ndarray | None = None
 
 
+MAX_EVAL_SEED = 2**32 - 1
+"""Largest evaluation seed (the smallest is 0, as for every env seed). Chunk k of a pairing
+plays env seed ``seed * 1000 + k``, which also seeds a torch generator (at most 2^64 - 1);
+32 bits keep every chunk's seed far inside that for any number of games."""
+
+
+SampleKey = tuple[np.ndarray, np.ndarray]
+"""(slots [B], generations [B]) of a sampled batch: what a priority update needs."""
+
+
+@overload
+def sample_key(batch: Batch) -> SampleKey: ...
+@overload
+def sample_key(batch: None) -> None: ...
+@overload
+def sample_key(batch: Batch | None) -> SampleKey | None: ...
+
+
+def sample_key(batch: Batch | None) -> SampleKey | None:
+    """The batch's (indices, generations); None for no batch. A batch that did not come
+    from a replay buffer (no generations) has no key: ValueError."""
+    if batch is None:
+        return None
+    if batch.generations is None:
+        raise ValueError("sample_key: the batch has no generations (not sampled from a replay buffer)")
+    return (batch.indices, batch.generations)
+
+
 @dataclass
 class Snapshot:
     """Versioned weights of one policy, as published by its learner."""
@@ -449,7 +477,7 @@ class Replay(Protocol):
                           xp: tuple[np.ndarray, np.ndarray] | None,
                           xp_prio: np.ndarray | None) -> None:
         """New priorities ([B] float64) of a sampled batch, addressed by its (slots [B],
-        generations [B]) (`pbt.builder.sample_key`)."""
+        generations [B]) (`sample_key`)."""
         ...
 
 
