@@ -89,3 +89,16 @@ def pytest_configure(config: pytest.Config) -> None:
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     torch.set_num_threads(max(1, cores // max(1, int(workers))))
+
+
+@pytest.fixture(autouse=True)
+def _python_sigint_handler():
+    """Each test starts with Python's own SIGINT handler, as a user's process does. A
+    pytest-xdist worker runs with SIGINT ignored, and the Ctrl-C tests check that a run
+    restores the handler it found (`signal.default_int_handler`)."""
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
