@@ -69,18 +69,12 @@ def method_config(folder: Path, method: str) -> Path:
 
 
 def final_scalar(run: Path, tag: str) -> float | None:
-    """The last value of a TensorBoard scalar of a run, or None when it was never logged."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
+    """The last value of a TensorBoard scalar of a run, or None when it was never logged
+    (`pbt.ladder.final_scalar`)."""
     sys.path.insert(0, str(REPO))
-    from pbt.base import layout
+    from pbt.ladder import final_scalar as last_value
 
-    acc = EventAccumulator(str(layout.RunLayout(run).tb), size_guidance={"scalars": 0})
-    acc.Reload()
-    if tag not in acc.Tags().get("scalars", []):
-        return None
-    events = acc.Scalars(tag)
-    return float(events[-1].value) if events else None
+    return last_value(run, tag)
 
 
 def _mean(xs: list[float]) -> float | None:

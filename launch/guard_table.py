@@ -22,8 +22,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from launch.cpu_study import final_scalar  # noqa: E402
 from pbt.checkpoint import latest_checkpoint, open_checkpoint  # noqa: E402
+from pbt.ladder import final_scalar, mean_se  # noqa: E402
 
 
 def run_row(run: Path) -> dict[str, Any]:
@@ -70,7 +70,7 @@ def print_rows(rows: list[dict[str, Any]]) -> None:
 
 
 def _mean(xs: list[float]) -> float | None:
-    return sum(xs) / len(xs) if xs else None
+    return mean_se(xs)[0]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -249,10 +249,10 @@ class Coordinator:
     def __init__(self, pop: PopulationConfig, flow: FlowConfig, sp_batch: int, xp_batch: int):
         self.pop = pop
         self.flow = flow
-        self.sp_batch = sp_batch
-        self.xp_batch = xp_batch
         self.policy_ids = pop.policy_ids
         self.br = pop.br
+        # fixed by the config: every decision below reads these instead of re-deriving them
+        self.plans = {p: batch_plan(pop, p, sp_batch, xp_batch) for p in self.policy_ids}
         self.env_steps = 0
         self.episodes = 0
         self.inserted: dict[tuple[int, EpisodeKind], int] = {}
@@ -332,7 +332,7 @@ class Coordinator:
     # --------------------------------------------------------------- decisions
     def plan(self, policy_id: int) -> BatchPlan:
         """`batch_plan` of learner `policy_id`."""
-        return batch_plan(self.pop, policy_id, self.sp_batch, self.xp_batch)
+        return self.plans[policy_id]
 
     def trains_on_xp(self, policy_id: int) -> bool:
         return self.plan(policy_id).trains_on_xp

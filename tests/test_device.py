@@ -50,12 +50,7 @@ no_cuda = pytest.mark.skipif(CUDA, reason="this machine has CUDA")
 PROJECT = (str(REPO / "agents"), str(REPO / "pbt"))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def smoke(*overrides: str) -> PoolConfig:

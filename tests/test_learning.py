@@ -25,13 +25,7 @@ from replay import PrioritizedEpisodeReplay, ReplayConfig
 # policy that sees only the current observation (a feed-forward net, or the
 # LSTM with its state zeroed) names c with probability exactly 1/2.
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Tiny tensors: extra intra-op threads only add OpenMP contention on a shared CI box.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 T_MEM, D_MEM, A_MEM = 8, 4, 3  # obs bits: cue0, cue1, last-step flag, constant 1; moves: 0, 1, no-op

@@ -36,12 +36,7 @@ SMALL = HanabiConfig(colors=2, ranks=3, hand_size=3, max_information_tokens=4, m
 NET = NetworkConfig(ff_hidden=16, lstm_hidden=16, lstm_layers=1)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def random_net(cfg: HanabiConfig, seed: int, net_cfg: NetworkConfig = NET) -> RecurrentQNet:
