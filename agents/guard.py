@@ -120,10 +120,19 @@ class TrajediGuardConfig:
     patience: int = 2
     """'restore': consecutive checks below the floor before a restore, >= 1. Our choice."""
     alpha_cut: float = 0.5
-    """'restore': factor on the member's alpha at each restore, in (0, 1] (after k restores the
-    weight is alpha x alpha_cut^k). Our choice (not tuned)."""
+    """'restore': factor on the member's alpha scale at each restore, in (0, 1] (after k restores
+    and no regrowth the weight is alpha x alpha_cut^k). Our choice (not tuned)."""
+    alpha_regrow: float = 1.0
+    """'restore': factor on the member's alpha scale at every later check that meets the floor,
+    >= 1, the scale capped at 1 (the configured alpha): a restore multiplies the scale by
+    `alpha_cut`, and each check the member passes afterwards multiplies it by `alpha_regrow`, so
+    the weight climbs back towards alpha until the next break (multiplicative decrease,
+    multiplicative increase). 1 (the default): no regrowth, the cut is for good (the first
+    version of this mode). A cut of 0.01 without regrowth leaves an alpha too small to move Q
+    values (RESULTS.md, "The repairing guard"); regrowth probes back towards the largest weight
+    the member holds its floor under."""
     ramp_updates: int = 200
-    """'restore': updates over which the weight rises linearly from 0 to alpha x alpha_cut^k
+    """'restore': updates over which the weight rises linearly from 0 to alpha x scale
     after the member (re)arms (its first check that meets the floor, and each restore), an
     int >= 0; 0: the weight jumps to its full value at once (the first version of this mode).
     Our choice (not tuned): 200 = 4 checks at the default `check_every`, so the guard sees the
@@ -142,6 +151,8 @@ class TrajediGuardConfig:
         check(self.patience >= 1, "patience", f"must be >= 1, got {self.patience}")
         check(math.isfinite(self.alpha_cut) and 0.0 < self.alpha_cut <= 1.0, "alpha_cut",
               f"must be in (0, 1], got {self.alpha_cut}")
+        check(math.isfinite(self.alpha_regrow) and self.alpha_regrow >= 1.0, "alpha_regrow",
+              f"must be finite and >= 1, got {self.alpha_regrow}")
         check(isinstance(self.ramp_updates, int) and not isinstance(self.ramp_updates, bool)
               and self.ramp_updates >= 0, "ramp_updates",
               f"must be an int >= 0, got {self.ramp_updates!r}")
@@ -261,7 +272,7 @@ class RestoreDecision:
     """The greedy evaluation just made."""
     weight: float
     """The TrajeDi weight of the next update (`RestoreGuard.weight_at`): 0 before the member
-    has met the floor, then rising over `ramp_updates` to alpha x alpha_cut^restores."""
+    has met the floor, then rising over `ramp_updates` to alpha x scale (`RestoreGuard`)."""
     restores: int
     """Restores so far (this one included)."""
     updates_lost: int
@@ -281,14 +292,16 @@ class RestoreGuard:
 
         E >= F:  below <- 0, keep these weights as the last good (at update u);
                  if not armed: armed <- True, the ramp starts at u
+                 else: scale <- min(1, scale x alpha_regrow)
         E <  F:  below <- below + 1; if armed and (below >= patience or this is the final
-                 check): restore the last good, restores += 1, alpha <- alpha x alpha_cut,
+                 check): restore the last good, restores += 1, scale <- scale x alpha_cut,
                  below <- 0, the ramp starts again at u,
                  updates lost += u - max(u_good, u_last_restore)   (each update counted once)
 
     The TrajeDi weight of update v (`weight_at`) is 0 until the member first meets the floor
     (there is nothing to restore before that); then, with u0 the update the ramp started at
-    and R = `ramp_updates`, alpha x alpha_cut^restores x min(1, (v - u0) / R) (R = 0: no ramp).
+    and R = `ramp_updates`, alpha x scale x min(1, (v - u0) / R) (R = 0: no ramp). The scale
+    starts at 1; with `alpha_regrow` 1 it is alpha_cut^restores.
 
     The final check (`final_due`, `check(..., final=True)`) is made once when the run's budget
     ends, so a run never ends on weights the guard has not seen.
@@ -304,6 +317,7 @@ class RestoreGuard:
         self.armed = False
         self.below = 0
         self.restores = 0
+        self.scale = 1.0  # the weight's factor on alpha: x alpha_cut per restore, x alpha_regrow per pass
         self.updates_lost = 0
         self.good_update = -1
         self.last_restore = -1
@@ -315,9 +329,9 @@ class RestoreGuard:
 
     @property
     def weight(self) -> float:
-        """The full TrajeDi weight the ramp rises to: alpha x alpha_cut^restores once armed, 0
-        before."""
-        return self.alpha * self.cfg.alpha_cut ** self.restores if self.armed else 0.0
+        """The full TrajeDi weight the ramp rises to: alpha x scale once armed (alpha x
+        alpha_cut^restores without regrowth), 0 before."""
+        return self.alpha * self.scale if self.armed else 0.0
 
     def weight_at(self, update: int) -> float:
         """The TrajeDi weight of update `update` (the one that brings the update count to
@@ -364,6 +378,8 @@ class RestoreGuard:
         if met:
             if not self.armed:
                 self.ramp_from = u
+            elif self.cfg.alpha_regrow != 1.0:
+                self.scale = min(1.0, self.scale * self.cfg.alpha_regrow)
             self.below, self.armed, self.good_update = 0, True, u
         else:
             self.below += 1
@@ -374,6 +390,7 @@ class RestoreGuard:
                 lost = u - max(self.good_update, self.last_restore)
                 self.last_restore = self.ramp_from = u
                 self.restores += 1
+                self.scale *= self.cfg.alpha_cut
                 self.updates_lost += lost
                 self.below = 0
         return RestoreDecision(keep=met, restore=restore, floor=floor, estimate=x,
@@ -383,7 +400,7 @@ class RestoreGuard:
     def state_dict(self) -> dict[str, Any]:
         """Everything `check` and `weight_at` depend on, as plain Python numbers."""
         return {"checks": self.checks, "armed": self.armed, "below": self.below,
-                "restores": self.restores, "updates_lost": self.updates_lost,
+                "restores": self.restores, "scale": self.scale, "updates_lost": self.updates_lost,
                 "good_update": self.good_update, "last_restore": self.last_restore,
                 "ramp_from": self.ramp_from, "last_check": self.last_check, "best": self.best,
                 "last_eval": self.last_eval, "last_floor": self.last_floor}
@@ -395,6 +412,8 @@ class RestoreGuard:
         self.checks, self.below = int(state["checks"]), int(state["below"])
         self.armed = bool(state["armed"])
         self.restores, self.updates_lost = int(state["restores"]), int(state["updates_lost"])
+        # a state saved before `alpha_regrow` existed: its scale was alpha_cut^restores
+        self.scale = float(state.get("scale", self.cfg.alpha_cut ** self.restores))
         self.good_update, self.last_restore = int(state["good_update"]), int(state["last_restore"])
         self.ramp_from = int(state.get("ramp_from", -1))
         self.last_check = int(state.get("last_check", -1))

@@ -377,25 +377,25 @@ class R2D2Learner:
                                  "positive sum")
 
     def _device_arrays(self, batch: Batch, name: str, cols: np.ndarray) -> dict[str, torch.Tensor]:
-        """Every array of `batch` the update reads, on the learner's device, moved once.
+        """Every step field of `batch` (the table's, `STEP_SPECS`) and the per-episode arrays the
+        update reads, on the learner's device, moved once.
 
         On the CPU these are views of the batch's arrays. On an accelerator they are packed
         into one pinned host buffer (kept per batch kind and reused) and sent in one
         non-blocking copy; the tensors returned are views into its device copy. Before a
         buffer is refilled, the event recorded after its last copy is waited on (it has long
         completed: every update ends by reading its results back)."""
-        arrays = {
-            "obs": np.asarray(batch.obs), "legal": np.asarray(batch.legal),
-            "action": np.asarray(batch.action), "aux": np.asarray(batch.aux),
-            "aux_mask": np.asarray(batch.aux_mask), "acting": np.asarray(batch.acting),
+        # every step field of the table (STEP_SPECS: obs [B, T, 2, D] .. logp_mu [B, T]) in
+        # its batch dtype, as collate makes them (no copy then), and the per-episode arrays
+        arrays = {spec.name: np.asarray(getattr(batch, spec.name), dtype=spec.batch_dtype)
+                  for spec in STEP_SPECS}
+        arrays.update({
             "mask": np.asarray(batch.mask, dtype=bool),
             "train_seat": np.asarray(batch.train_seat, dtype=bool),
-            "reward": np.asarray(batch.reward, dtype=np.float32),
             "length": np.asarray(batch.length, dtype=np.int64),
             "is_weight": np.asarray(batch.is_weight, dtype=np.float32),
-            "logp_mu": np.asarray(batch.logp_mu, dtype=np.float32),
             "cols": np.asarray(cols, dtype=np.int64),
-        }
+        })
         if self.device.type == "cpu":
             return {k: torch.as_tensor(v) for k, v in arrays.items()}
         spans, total = {}, 0

@@ -106,11 +106,13 @@ class PolicyBuffers:
             for p, c in zip(*np.unique(partners, return_counts=True), strict=True):
                 self.xp_partners[int(p)] = self.xp_partners.get(int(p), 0) + int(c)
 
-    def can_sample(self) -> bool:
-        """Whether each buffer holds at least one batch of episodes."""
-        return len(self.sp) >= self.sp_batch and (self.xp is None or len(self.xp) >= self.xp_batch)
-
-    def sample(self) -> tuple[Batch, Batch | None]:
+    def sample(self) -> tuple[Batch, Batch | None] | None:
+        """(SP batch, XP batch or None where the policy has no XP buffer); None while a buffer
+        holds fewer episodes than its batch, and then nothing is drawn (`core.Replay.sample`).
+        A fixed member (batch 0, never updated) gets None too."""
+        if (self.sp_batch < 1 or len(self.sp) < self.sp_batch
+                or (self.xp is not None and len(self.xp) < self.xp_batch)):
+            return None
         sp = self.sp.sample(self.sp_batch)
         xp = self.xp.sample(self.xp_batch) if self.xp is not None else None
         return sp, xp

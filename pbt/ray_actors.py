@@ -66,9 +66,9 @@ class ReplayActor:
         return self.buffers.counts()
 
     def sample(self) -> tuple[Batch, Batch | None] | None:
-        """(SP batch, XP batch or None), or None while a buffer holds fewer episodes than a
-        batch (a rebuilt or restored replay that the coordinator's counts run ahead of)."""
-        return self.buffers.sample() if self.buffers.can_sample() else None
+        """`PolicyBuffers.sample`: None while a buffer holds fewer episodes than a batch (a
+        rebuilt or restored replay that the coordinator's counts run ahead of)."""
+        return self.buffers.sample()
 
     def update_priorities(self, sp: SampleKey, sp_prio, xp: SampleKey | None, xp_prio) -> None:
         self.buffers.update_priorities(sp, sp_prio, xp, xp_prio)

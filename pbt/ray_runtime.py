@@ -13,10 +13,11 @@ runtime uses (with proxies that forward its `Replay` and `Store` calls to the ac
 `RolloutActor` the same `RolloutWorker`, routing its episodes with `pbt.base.core.route`.
 
 The driver (`RayRunner`, in the process that runs `launch/hanabi_pool.py`) places the actors
-and schedules their calls: it keeps `flow.max_inflight_rollouts` rollout calls in flight per
-worker and asks each learner for as many updates as the `Coordinator` allows
-(`updates_allowed` / `reserve`, then `settle` or `cancel`), handling results as they arrive
-(`ray.wait`). It decides nothing about flow itself. Every call has a timeout; a dead or hung
+and schedules their calls: on every loop iteration it tells the `Coordinator` what is in
+flight and starts what `Coordinator.decide` allows (rollout calls per worker, one call of k
+updates per learner, `reserve`d as it goes out, then `settle`d or `cancel`led), handling
+results as they arrive (`ray.wait`). It decides nothing about flow itself: the in-flight
+caps, the bounds and the warm-up are the coordinator's. Every call has a timeout; a dead or hung
 actor is reported by name and rebuilt by `pbt.supervisor.Supervisor` (workers by Ray itself,
 up to `ray.worker_max_restarts`; learners and replays from the last checkpoint), so the run
 never waits silently on a dead actor.
@@ -34,7 +35,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import ray
 from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
@@ -63,6 +64,14 @@ def _actor_class(cls: type) -> Any:
     """`cls` as Ray made it (`.remote`, `.options`): mypy skips ray (mypy.ini), so it sees
     the class a @ray.remote decorator returns as the plain class."""
     return cls
+
+
+def _kill(actor: Any) -> None:
+    """Stop `actor` for good; one already dead is fine."""
+    try:
+        ray.kill(actor, no_restart=True)
+    except Exception:  # noqa: BLE001 - already dead is fine
+        pass
 
 
 @contextlib.contextmanager
@@ -138,9 +147,9 @@ class RayRunner(RunnerBase):
         self._cfg_ref = ray.put(cfg)  # shared by the evaluation tasks
         self.store = _actor_class(SnapshotStoreActor).remote()
         self.logger = _actor_class(LoggerActor).remote(str(layout.RunLayout(self.logdir).tb))
-        self.replays = {p: self._new_replay(p) for p in self.policy_ids}
-        self.learners = {p: self._new_learner(p) for p in self.policy_ids}
-        self.workers = {w: self._new_worker(w) for w in range(cfg.rollout.num_workers)}
+        self.replays = {p: self.new_replay(p) for p in self.policy_ids}
+        self.learners = {p: self.new_learner(p) for p in self.policy_ids}
+        self.workers = {w: self.new_worker(w) for w in range(cfg.rollout.num_workers)}
         self.supervisor = Supervisor(self)
         self._wait_placed()
         ray.get([lrn.publish.remote() for lrn in self.learners.values()], timeout=cfg.ray.call_timeout_s)
@@ -199,14 +208,24 @@ class RayRunner(RunnerBase):
         ray.get(ready)
 
     # ----------------------------------------------------------- factories
-    def _new_replay(self, policy_id: int):
+    # Every actor of the run is made by these factories, at the start and when the supervisor
+    # rebuilds one; the handle maps (`workers`, `learners`, `replays`) are written only here
+    # and in __init__ / shutdown. The supervisor asks for a replacement (`replace_learner`,
+    # `replace_replay`, `restart_worker`), gets the handle back and brings that actor up to
+    # date (state from the checkpoint, the coordinator's counts, the replay handles).
+    def new_replay(self, policy_id: int) -> Any:
+        """A new, empty replay actor for `policy_id` (not installed: see `replace_replay`)."""
         return _actor_class(ReplayActor).remote(self.cfg, policy_id)
 
-    def _new_learner(self, policy_id: int):
+    def new_learner(self, policy_id: int) -> Any:
+        """A new learner actor for `policy_id` at update 0, sampling from the installed replay
+        of `policy_id` (not installed: see `replace_learner`)."""
         return _actor_class(LearnerActor).options(**Demand.of(self.cfg).learner_resources()).remote(
             self.cfg, policy_id, self.dims, self.replays[policy_id], self.store)
 
-    def _new_worker(self, w: int):
+    def new_worker(self, w: int) -> Any:
+        """A new rollout worker actor `w`, writing to the installed replays (Ray restarts it
+        in place when it dies: `restart_worker`)."""
         r = self.cfg.ray
         opts: dict[str, Any] = {**Demand.of(self.cfg).worker_resources(),
                                 "max_restarts": r.worker_max_restarts, "max_task_retries": 0}
@@ -215,6 +234,32 @@ class RayRunner(RunnerBase):
         # the config goes by value (small, inlined in the creation task): Ray re-runs the
         # constructor on restart, and an argument held only in the object store could be gone
         return _actor_class(RolloutActor).options(**opts).remote(self.cfg, w, self.replays, self.store, self.resumes)
+
+    def replace_learner(self, policy_id: int) -> Any:
+        """Kill the learner actor of `policy_id` (if it still runs), install a new one from
+        `new_learner` in its place, and return it; loading its state is the caller's."""
+        _kill(self.learners[policy_id])
+        self.learners[policy_id] = actor = self.new_learner(policy_id)
+        return actor
+
+    def replace_replay(self, policy_id: int) -> Any:
+        """Kill the replay actor of `policy_id` (if it still runs), install a new empty one from
+        `new_replay` in its place, and return it. Its learner and the workers still hold the
+        old handle: loading the new one and handing it to them are the caller's."""
+        _kill(self.replays[policy_id])
+        self.replays[policy_id] = actor = self.new_replay(policy_id)
+        return actor
+
+    def restart_worker(self, w: int, hung: bool = False) -> Any:
+        """Count a restart of rollout worker `w` and return its handle, which Ray keeps across
+        restarts (it re-runs the constructor, up to `ray.worker_max_restarts` times). A dead
+        worker is restarted by Ray already; a `hung` one is killed here so that Ray restarts it.
+        Waiting for it and sending it the current replay handles are the caller's."""
+        actor = self.workers[w]
+        if hung:
+            ray.kill(actor, no_restart=False)
+        self.worker_restarts += 1
+        return actor
 
     # --------------------------------------------------------------- hooks
     def learner_states(self) -> dict[int, dict[str, Any]]:
@@ -252,22 +297,26 @@ class RayRunner(RunnerBase):
             self.logger.image.remote(tag, step, png)
 
     # ---------------------------------------------------------- scheduling
-    def _busy(self, role: str, index: int) -> int:
-        return sum(1 for c in self.inflight.values() if c.role == role and c.index == index)
+    def _calls(self, role: str, ids: Iterable[int]) -> dict[int, int]:
+        """Calls in flight of each actor of `role` ("worker", "learner"), by its id."""
+        busy = dict.fromkeys(ids, 0)
+        for c in self.inflight.values():
+            if c.role == role and c.index in busy:
+                busy[c.index] += 1
+        return busy
 
     def _submit(self) -> None:
+        """Start what the coordinator says may run now (`Coordinator.decide`)."""
         now = time.monotonic()
-        rollouts = self.coord.rollouts_allowed()
-        for w, actor in self.workers.items():
-            while rollouts and self._busy("worker", w) < self.cfg.flow.max_inflight_rollouts:
-                ref = actor.run.remote(self.cfg.rollout.steps_per_call, self.matches)
+        decision = self.coord.decide(self._calls("worker", self.workers),
+                                     self._calls("learner", self.learners))
+        for w, n in decision.rollouts.items():
+            for _ in range(n):
+                ref = self.workers[w].run.remote(self.cfg.rollout.steps_per_call, self.matches)
                 self.inflight[ref] = Call("worker", w, now)
-        for p, actor in self.learners.items():
-            if self._busy("learner", p) >= self.cfg.flow.max_inflight_updates:
-                continue
-            k = self.coord.updates_allowed(p)
+        for p, k in decision.updates.items():
             if k > 0:
-                ref = actor.train.remote(k)
+                ref = self.learners[p].train.remote(k)
                 self.inflight[ref] = Call("learner", p, now, k)
                 self.coord.reserve(p, k)  # its samples count now: a second call cannot overshoot
 

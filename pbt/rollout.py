@@ -10,9 +10,11 @@ their LSTM every move (the non-acting seat plays the no-op), which is what the
 learner replays. This worker decides who plays where and records what was
 played.
 
-Moves are written into per-game preallocated buffers (vectorised over games)
-and cut into `Episode` records when a game ends. Ray-free: the Ray actor in
-`pbt.ray_runtime` only wraps this object.
+Moves are written into per-game preallocated buffers (vectorised over games),
+one per step field of the episode table (`pbt.base.core.EPISODE_FIELDS`: names,
+shapes and dtypes come from there), and cut into `Episode` records when a game
+ends; a field added to the table needs only the line of `run` that fills it.
+Ray-free: the Ray actor in `pbt.ray_actors` only wraps this object.
 """
 
 from __future__ import annotations
@@ -26,22 +28,31 @@ import torch
 from agents.r2d2 import ExplorationConfig, NetworkConfig, RecurrentQNet, per_game_epsilons
 from envs.factory import EnvConfig, make_vec_env
 from envs.vec_env import StepOutput
-from pbt.base.core import Episode, EpisodeKind, EpisodeSummary, Match, RolloutStats, Snapshot
+from pbt.base.core import (
+    STEP_SPECS,
+    Episode,
+    EpisodeKind,
+    EpisodeSummary,
+    Match,
+    RolloutStats,
+    Snapshot,
+)
 from pbt.policies import BatchedPolicies
 from pbt.policies import acting_device as acting_device  # RolloutConfig.device's meaning
 from pbt.rollout_config import RolloutConfig as RolloutConfig  # torch-free; imported here too
 
 
 class _EpisodeBuffers:
-    """Per-game growing arrays: field[g, t] holds move t of game g's current episode."""
+    """Per-game growing arrays of the per-step Episode fields (`pbt.base.core.STEP_SPECS`):
+    field[g, t] holds move t of game g's current episode. The fields, their per-step shapes
+    and dtypes come from the table; the worker only fills them (`RolloutWorker.run`)."""
 
     def __init__(self, n: int, obs_dim: int, num_actions: int, hand: int, cap: int = 96):
         self.n, self.cap = n, cap
-        self.shapes = {
-            "obs": ((2, obs_dim), np.uint8), "legal": ((2, num_actions), np.bool_),
-            "action": ((2,), np.int16), "acting": ((), np.int8), "reward": ((), np.float32),
-            "aux": ((2, hand), np.int8), "aux_mask": ((2, hand), np.bool_), "logp_mu": ((), np.float32),
-        }
+        sizes = {"T": 1, "D": obs_dim, "A": num_actions, "H": hand}
+        # name -> (one step's shape, dtype): the spec's dims after T, e.g. obs ((2, D), uint8)
+        self.shapes: dict[str, tuple[tuple[int, ...], np.dtype]] = {
+            spec.name: (spec.shape(sizes)[1:], spec.dtype) for spec in STEP_SPECS}
         self.arrays: dict[str, np.ndarray] = {k: np.zeros((n, cap) + s, d) for k, (s, d) in self.shapes.items()}
 
     def write(self, t: np.ndarray, **fields: np.ndarray) -> None:
@@ -55,6 +66,8 @@ class _EpisodeBuffers:
             self.arrays[k][rows, t] = v
 
     def cut(self, g: int, length: int) -> dict[str, np.ndarray]:
+        """Every step field of game g's first `length` moves (copies): the keyword arguments
+        of its `Episode` that have a time axis."""
         return {k: a[g, :length].copy() for k, a in self.arrays.items()}
 
 
@@ -182,10 +195,9 @@ class RolloutWorker:
                 vers = (int(self.slot_versions[g, 0]), int(self.slot_versions[g, 1]))
                 length = int(self.t[g])
                 if buf is not None:
-                    f = buf.cut(g, length)
+                    # the step fields as the table lists them; the per-episode ones by hand
                     episodes.append(Episode(
-                        obs=f["obs"], legal=f["legal"], action=f["action"], acting=f["acting"],
-                        reward=f["reward"], aux=f["aux"], aux_mask=f["aux_mask"], logp_mu=f["logp_mu"],
+                        **buf.cut(g, length),
                         colour_perm=self.slot_perm[g].copy(), policy_ids=ids, policy_versions=vers,
                         score=int(nxt.score[g]), kind=self.slot_kind[g], worker=self.worker_id))
                 self.t[g] = 0

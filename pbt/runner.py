@@ -606,16 +606,10 @@ class SerialRunner(RunnerBase):
                 self.buffers[p].add(group)
             self.coord.record_rollout(stats)
             self.metrics.on_rollout(stats)
-        # learners: round robin while the flow control allows (every policy's permission is
-        # decided before any of them updates); without a samples-per-insert bound, one update
-        # each per rollout round keeps the serial loop finite
-        for _ in range(10_000):
-            ready = [p for p in self.policy_ids
-                     if self.coord.may_update(p) and self.buffers[p].can_sample()]
+        # learners: the coordinator's passes, one update each of the policies it names
+        for ready in self.coord.serial_round():
             for p in ready:
                 self._train(p)
-            if not ready or self.cfg.flow.max_samples_per_insert <= 0:
-                break
         for p in self.policy_ids:
             self.metrics.on_replay(p, self.buffers[p].counts())
         if self.eval_due():

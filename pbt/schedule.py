@@ -17,14 +17,25 @@ as *targets* instead of a lock step:
 The coordinator observes (rollout stats, update counters) and decides; it
 never reaches into learners or buffers, so the same decisions drive both
 runtimes and are tested without either (docs/design.md §9). It is the only
-owner of this state: runtimes report through the `record_*` methods and, for
-update calls in flight (Ray runtime), through `reserve` / `settle` / `cancel`;
-nothing else writes its attributes.
+owner of this state and of every flow-control rule: the runtimes ask it what
+may run now and enforce nothing themselves. They report through the
+`record_*` methods and, for update calls in flight (Ray runtime), through
+`reserve` / `settle` / `cancel`; nothing else writes its attributes.
 
-Serial runtime: ``may_update(p)`` before each single update, then
-``record_update``. Ray runtime, per learner call::
+Each bound is written once (`_room`), and both runtimes' questions go
+through it, counting the updates of calls in flight the same way.
 
-    k = coord.updates_allowed(p)        # 0: no call now
+Serial runtime, after every round of rollouts::
+
+    for ready in coord.serial_round():  # passes; each policy in `ready` gets one update
+        for p in ready:
+            ...                         # one update of p
+            coord.record_update(p, num_updates, sampled)
+
+Ray runtime, on every loop iteration::
+
+    d = coord.decide(rollout_calls, update_calls)   # what is in flight, per worker / learner
+    # d.rollouts[w] new rollout calls of worker w; d.updates[p] updates of one new call of p
     coord.reserve(p, k)                 # the call's samples count from now on
     ...                                 # the call runs k updates, or fewer
     coord.settle(p, k, num_updates, sampled)     # or, if the call was lost:
@@ -33,8 +44,9 @@ Serial runtime: ``may_update(p)`` before each single update, then
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Iterator, Literal, Mapping
 
 import numpy as np
 
@@ -176,7 +188,8 @@ class FlowConfig:
     few games until it overfits them. <= 0 disables the bound (learners run free)."""
     min_samples_per_insert: float = 0.0
     """Lower bound on episodes sampled per episode inserted, for every learner that is free to
-    update; new rollout calls wait while a learner is below it (Ray runtime). Why: on a small
+    update; rollouts wait while a learner is below it (Ray runtime: no new rollout call; serial
+    runtime: its learners keep updating before the next round of rollouts). Why: on a small
     machine rollouts otherwise take the CPU from learning, and most games are never learned
     from. Learners that wait for another reason (warm-up, the BR rules) never hold rollouts
     back, so the bound cannot deadlock. 0 disables it."""
@@ -184,8 +197,9 @@ class FlowConfig:
     """Learner updates between snapshot publications. Why: moving weights costs time; actors and
     the other members then see weights at most this many updates old (plus refresh lag)."""
     br_updates_per_member_update: float = 1.0
-    """BR updates allowed per update of the slowest member (Algorithm 1: one BR update per
-    round of member updates). <= 0 removes the bound."""
+    """BR updates allowed per update of the slowest learning member (Algorithm 1: one BR
+    update per round of member updates): the BR's updates, those of its calls in flight
+    included, stay <= this x the slowest member's + `BR_LEAD` (1). <= 0 removes the bound."""
     br_max_staleness: int = 100
     """Largest allowed gap, in member updates, between a member's latest published snapshot and
     the newest snapshot of that member that played in the BR's XP data; the BR waits while any
@@ -236,6 +250,52 @@ def weighted_cycle(weights: list[tuple[Match, float]], length: int) -> list[Matc
     return out
 
 
+# How far the BR may run past its ratio bound, in updates: its updates (calls in flight
+# counted) stay <= br_updates_per_member_update x (the slowest member's updates) + BR_LEAD.
+# With 1, the BR's k-th update may run beside the members' k-th, before the slowest of them
+# has finished it (a serial pass decides before any of its updates runs), as in Algorithm 1's
+# round; it also lets the BR end a run one update past ratio x slowest. 0 would be the bound
+# exactly, but changes the results of serial runs (both tests/test_digest.py runs end with the
+# BR one update behind where it ends now), so it waits for a deliberate re-pin.
+BR_LEAD = 1
+
+# The serial runtime's safety net: most passes of updates in one round (`serial_round`). Each
+# pass draws at least one batch per ready learner, so the samples-per-insert bounds end a round
+# long before; the cap only stops a loop whose updates draw nothing.
+SERIAL_MAX_PASSES = 10_000
+
+# The match cycle (`Coordinator.matches`) gives the rarest match about MATCH_CYCLE_REPEATS
+# positions, so the other weights are represented to within ~1/MATCH_CYCLE_REPEATS of it...
+MATCH_CYCLE_REPEATS = 8
+# ... in a list of at most MATCH_CYCLE_MAX matches: every worker holds the list, and the Ray
+# runtime sends it with every rollout call. Where the total weight exceeds 32 times the
+# rarest's, the cap wins and the rarest match gets fewer than 8 positions (none, where its
+# weight is below 1/256 of the total).
+MATCH_CYCLE_MAX = 256
+
+
+def _fit(used: int, per: int, limit: float) -> int:
+    """The most k >= 0 with used + k * per <= limit (`per` >= 1). The floor division gives it
+    but for float rounding, which the final comparisons correct."""
+    k = max(int((limit - used) // per), 0)
+    if used + (k + 1) * per <= limit:
+        k += 1
+    if k > 0 and used + k * per > limit:
+        k -= 1
+    return k
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the Ray runtime may start now (`Coordinator.decide`)."""
+
+    rollouts: dict[int, int]
+    """New rollout calls each worker may start, by worker id (0: none)."""
+    updates: dict[int, int]
+    """Updates of the one new call each learner may start, by policy id (0 or absent: no call;
+    absent: the learner already has `flow.max_inflight_updates` calls in flight)."""
+
+
 class Coordinator:
     """Schedule state and decisions (see module docstring). Checkpointable.
 
@@ -281,9 +341,11 @@ class Coordinator:
         if self.br is not None:
             weights.append((Match((self.br, self.br), "sp"), self.pop.br_sp_weight))
         total = sum(w for _, w in weights)
-        # long enough that every weight is represented to within ~1/length
-        length = max(len(weights), int(round(8 * total / min(w for _, w in weights if w > 0))))
-        return weighted_cycle(weights, min(length, 256))
+        # total / (the smallest weight) positions hold the rarest match once; the cycle repeats
+        # that MATCH_CYCLE_REPEATS times, so rounding moves any weight by ~1/8 of the rarest's
+        rarest = min(w for _, w in weights if w > 0)
+        length = max(len(weights), int(round(MATCH_CYCLE_REPEATS * total / rarest)))
+        return weighted_cycle(weights, min(length, MATCH_CYCLE_MAX))
 
     # ------------------------------------------------------------- observation
     def record_rollout(self, stats: RolloutStats) -> None:
@@ -362,41 +424,58 @@ class Coordinator:
                 if self.xp_member_version[i] >= 0 else -1
                 for i in range(self.pop.n_members)}
 
-    def may_update(self, policy_id: int) -> bool:
-        """Whether learner `policy_id` may run one more update now (reason in `self.blocked`)."""
-        if not self.plan(policy_id).learns:
-            self.blocked[policy_id] = "fixed"
-            return False
+    def _room(self, policy_id: int) -> float:
+        """How many more updates learner `policy_id` may start now under every bound, the
+        updates of its calls in flight counted as done (math.inf: no bound applies). 0: none,
+        and `self.blocked[policy_id]` says why; otherwise its entry is cleared. The one place
+        each bound is written: `may_update`, `updates_allowed`, `decide` and `serial_round`
+        all read it."""
+        plan = self.plan(policy_id)
+        if not plan.learns:
+            return self._block(policy_id, "fixed")
         sp_in = self.inserted.get((policy_id, "sp"), 0)
         xp_in = self.inserted.get((policy_id, "xp"), 0)
         sp_now = sp_in - self.warm_offset.get((policy_id, "sp"), 0)
         xp_now = xp_in - self.warm_offset.get((policy_id, "xp"), 0)
         warm = self.flow.warmup_episodes
-        spb, xpb = self.batch_sizes(policy_id)
         # a buffer is never sampled below its batch: PoolConfig keeps warm >= the configured
         # sizes, and an eq7 BR, whose XP batch is larger, waits for that many (`batch_plan`)
-        if sp_now < max(warm, spb) or (self.trains_on_xp(policy_id) and xp_now < max(warm, xpb)):
-            self.blocked[policy_id] = "warmup"
-            return False
+        if sp_now < max(warm, plan.sp) or (plan.trains_on_xp and xp_now < max(warm, plan.xp)):
+            return self._block(policy_id, "warmup")
+        room = math.inf
         spi = self.flow.max_samples_per_insert
-        if spi > 0 and self._committed(policy_id) + spb + xpb > spi * (sp_in + xp_in):
-            self.blocked[policy_id] = "samples_per_insert"
-            return False
+        if spi > 0:
+            # episodes drawn (calls in flight included) + k updates' batches <= spi x inserted
+            room = _fit(self._committed(policy_id), plan.sp + plan.xp, spi * (sp_in + xp_in))
+            if room < 1:
+                return self._block(policy_id, "samples_per_insert")
         if policy_id == self.br:
             ratio = self.flow.br_updates_per_member_update
             slowest = self._slowest_member()
-            if ratio > 0 and slowest is not None and self.updates[policy_id] + 1 > ratio * slowest + 1:
-                self.blocked[policy_id] = "br_ratio"
-                return False
+            if ratio > 0 and slowest is not None:
+                # BR updates (calls in flight included) + k <= ratio x slowest + BR_LEAD
+                done = self.updates[policy_id] + self.in_flight[policy_id]
+                room = min(room, _fit(done, 1, ratio * slowest + BR_LEAD))
+                if room < 1:
+                    return self._block(policy_id, "br_ratio")
             stale = self.member_staleness()
             if any(s < 0 or s > self.flow.br_max_staleness for s in stale.values()):
-                self.blocked[policy_id] = "member_staleness"
-                return False
+                return self._block(policy_id, "member_staleness")
         self.blocked.pop(policy_id, None)
-        return True
+        return room
+
+    def _block(self, policy_id: int, why: str) -> float:
+        self.blocked[policy_id] = why
+        return 0
+
+    def may_update(self, policy_id: int) -> bool:
+        """Whether learner `policy_id` may start one more update now (reason in `self.blocked`)."""
+        return self._room(policy_id) >= 1
 
     def rollouts_allowed(self) -> bool:
-        """False while a learner that may update is below `min_samples_per_insert`."""
+        """False while a learner that may update is below `min_samples_per_insert` (both
+        runtimes: `decide` starts no rollout call, and `serial_round` keeps its learners
+        updating until it is true again)."""
         low = self.flow.min_samples_per_insert
         if low <= 0:
             return True
@@ -406,29 +485,49 @@ class Coordinator:
                 return False
         return True
 
-    # ------------------------------------------------- update calls in flight (Ray runtime)
     def updates_allowed(self, policy_id: int) -> int:
-        """How many updates one more call of learner `policy_id` may run now (0: no call).
+        """How many updates one more call of learner `policy_id` may run now (0: no call):
+        what `_room` leaves (the calls in flight counted), at most `flow.max_updates_per_call`."""
+        return int(min(self._room(policy_id), self.flow.max_updates_per_call))
 
-        `may_update`, then as many updates as fit, at most `flow.max_updates_per_call`: under
-        `max_samples_per_insert` counting the samples of the calls in flight, and for the BR
-        under its ratio bound counting the updates of the calls in flight.
-        """
-        if not self.may_update(policy_id):
-            return 0
-        spb, xpb = self.batch_sizes(policy_id)
-        cap = self.flow.max_updates_per_call
-        spi = self.flow.max_samples_per_insert
-        if spi > 0:
-            room = int((spi * self._inserted(policy_id) - self._committed(policy_id)) // (spb + xpb))
-            cap = min(cap, room)
-        ratio = self.flow.br_updates_per_member_update
-        slowest = self._slowest_member()
-        if policy_id == self.br and ratio > 0 and slowest is not None:
-            room = int(ratio * slowest + 1 - self.updates[policy_id] - self.in_flight[policy_id])
-            cap = min(cap, room)
-        return max(cap, 0)
+    def decide(self, rollout_calls: Mapping[int, int], update_calls: Mapping[int, int]) -> Decision:
+        """What the Ray runtime may start now, given the calls it has in flight:
+        `rollout_calls[w]` of worker w (every worker id a key) and `update_calls[p]` of
+        learner p (a missing id: none).
 
+        A worker gets calls up to `flow.max_inflight_rollouts`, none while `rollouts_allowed`
+        is false. A learner with `flow.max_inflight_updates` calls in flight gets none (and is
+        not asked); any other gets one call of `updates_allowed` updates (0: no call). Every
+        answer is read off the same state, so the runtime may start them in any order, each
+        call being `reserve`d as it goes out."""
+        go = self.rollouts_allowed()
+        cap = self.flow.max_inflight_rollouts
+        rollouts = {w: max(cap - n, 0) if go else 0 for w, n in rollout_calls.items()}
+        updates = {p: self.updates_allowed(p)
+                   for p in self.policy_ids
+                   if update_calls.get(p, 0) < self.flow.max_inflight_updates}
+        return Decision(rollouts, updates)
+
+    def serial_round(self) -> Iterator[list[int]]:
+        """The serial runtime's learning between two rounds of rollouts, as passes: each yields
+        the policies that get one update now, all decided before any of them updates (one
+        learner's update in a pass does not change another's permission in that pass). The
+        caller runs those updates and records them (`record_update`) before the next pass.
+
+        Passes go on while any policy may update and either `max_samples_per_insert` bounds
+        the learners (they stop at it) or `rollouts_allowed` is false (the learners catch up
+        to `min_samples_per_insert` before the next rollouts). Without either bound a round is
+        one pass: one update per policy per round of rollouts, as Algorithm 1. At most
+        `SERIAL_MAX_PASSES` passes."""
+        for _ in range(SERIAL_MAX_PASSES):
+            ready = [p for p in self.policy_ids if self.may_update(p)]
+            if not ready:
+                return
+            yield ready
+            if self.flow.max_samples_per_insert <= 0 and self.rollouts_allowed():
+                return
+
+    # ------------------------------------------------- update calls in flight (Ray runtime)
     def reserve(self, policy_id: int, num_updates: int) -> None:
         """A call of `num_updates` updates of learner `policy_id` goes out: its samples count
         against the bounds from now on (`num_updates` times the batch sizes)."""

@@ -13,6 +13,11 @@ what died and brings it back:
 - the snapshot store cannot be rebuilt mid-run (it holds every policy's weights): its death
   stops the run with a hint to resume from the last checkpoint.
 
+The runner makes and installs every actor: the supervisor asks it for a replacement through
+its public factories (`replace_learner`, `replace_replay`, `restart_worker`, listed in
+`Supervised`), gets the handle back and brings that actor up to date. It reads the runner's
+handle maps but never writes them.
+
 Every wait has a timeout (`ray.call_timeout_s`), so a dead actor is reported by name and the
 run never waits silently.
 """
@@ -23,7 +28,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Literal, Protocol
+from typing import Any, Callable, Literal, Mapping, Protocol
 
 import ray
 from ray.exceptions import (
@@ -60,33 +65,57 @@ class Call:
 
 
 class Supervised(Protocol):
-    """What the supervisor uses of the runner (`pbt.ray_runtime.RayRunner`)."""
+    """What the supervisor uses of the runner (`pbt.ray_runtime.RayRunner`): its public
+    factories, and its handle maps read-only (the runner installs every actor itself)."""
 
     cfg: PoolConfig
     n: int
     coord: Coordinator
     ckpt_root: Path
     log: Callable[[str], None]
-    worker_restarts: int
     store: Any
-    workers: dict[int, Any]
-    """Rollout actor handles by worker id."""
-    learners: dict[int, Any]
-    """Learner actor handles by policy id."""
-    replays: dict[int, Any]
-    """Replay actor handles by policy id."""
 
-    def _new_learner(self, policy_id: int) -> Any: ...
+    @property
+    def worker_restarts(self) -> int:
+        """Rollout worker restarts over the run (all sessions)."""
+        ...
 
-    def _new_replay(self, policy_id: int) -> Any: ...
+    @property
+    def workers(self) -> Mapping[int, Any]:
+        """Rollout actor handles by worker id."""
+        ...
+
+    @property
+    def learners(self) -> Mapping[int, Any]:
+        """Learner actor handles by policy id."""
+        ...
+
+    @property
+    def replays(self) -> Mapping[int, Any]:
+        """Replay actor handles by policy id."""
+        ...
+
+    def replace_learner(self, policy_id: int) -> Any:
+        """Kill the learner of `policy_id`, install a new one (update 0) and return it."""
+        ...
+
+    def replace_replay(self, policy_id: int) -> Any:
+        """Kill the replay of `policy_id`, install a new empty one and return it."""
+        ...
+
+    def restart_worker(self, w: int, hung: bool = False) -> Any:
+        """Count a restart of worker `w` (killing it first if `hung`); its handle."""
+        ...
 
 
 class Supervisor:
     """Brings dead or hung actors of one `RayRunner` back (see the module docstring).
 
-    It swaps rebuilt actors into the runner's handle maps and reports to the coordinator
-    through its methods (`record_update`, `record_publish`, `set_stored`); it never touches
-    calls in flight or their reservations, which are the runner's.
+    It asks the runner for new actors through its public factories (`replace_learner`,
+    `replace_replay`, `restart_worker`), which install them and hand them back, brings them up
+    to date, and reports to the coordinator through its methods (`record_update`,
+    `record_publish`, `set_stored`). It never writes the runner's handle maps, and never
+    touches calls in flight or their reservations, which are the runner's.
     """
 
     def __init__(self, runner: Supervised):
@@ -126,7 +155,7 @@ class Supervisor:
     def actor_died(self, call: Call, err: Exception) -> None:
         """The called actor itself is gone: restart a worker, rebuild a learner."""
         if call.role == "worker":
-            self.r.worker_restarts += 1
+            self.r.restart_worker(call.index)
             self.r.log(f"rollout worker {call.index} died ({type(err).__name__}); Ray restarts it "
                        f"(restart {self.r.worker_restarts}); its matches are re-assigned on the next call")
             self.wait_restarted(call.index)
@@ -161,8 +190,7 @@ class Supervisor:
         self.r.log(f"{self.who(call)}: call still running after {self.timeout:.0f} s "
                    "(ray.call_timeout_s); treating the actor as hung and rebuilding it")
         if call.role == "worker":
-            ray.kill(self.r.workers[call.index], no_restart=False)  # Ray restarts it
-            self.r.worker_restarts += 1
+            self.r.restart_worker(call.index, hung=True)  # killed; Ray restarts it
             self.wait_restarted(call.index)
         elif call.role == "learner":
             self.rebuild_learner(call.index, reason="hung")
@@ -190,7 +218,7 @@ class Supervisor:
                                    f"{self.r.cfg.ray.worker_max_restarts}): {err}") from err
         raise RuntimeError(f"rollout worker {w} still restarting after {self.timeout:g} s")
 
-    def dead(self, actors: dict[int, Any]) -> list[int]:
+    def dead(self, actors: Mapping[int, Any]) -> list[int]:
         """Ids of the actors that do not answer a ping (all pinged at once, one timeout)."""
         refs = {a.process_id.remote(): key for key, a in actors.items()}
         ready, pending = ray.wait(list(refs), num_returns=len(refs), timeout=self.timeout)
@@ -215,11 +243,7 @@ class Supervisor:
         r, timeout = self.r, self.timeout
         name = policy_name(policy_id, r.n)
         self.learner_rebuilds += 1
-        try:
-            ray.kill(r.learners[policy_id], no_restart=True)
-        except Exception:  # noqa: BLE001 - already dead is fine
-            pass
-        r.learners[policy_id] = actor = r._new_learner(policy_id)
+        actor = r.replace_learner(policy_id)  # the old one killed, the new one installed
         reader = self._checkpoint_reader()
         if reader is not None:
             ray.get(actor.load_state_dict.remote(reader.load_state(layout.learner_state(policy_id))),
@@ -247,11 +271,7 @@ class Supervisor:
         r, timeout = self.r, self.timeout
         self.replay_rebuilds += 1
         name = policy_name(policy_id, r.n)
-        try:
-            ray.kill(r.replays[policy_id], no_restart=True)
-        except Exception:  # noqa: BLE001 - already dead is fine
-            pass
-        r.replays[policy_id] = actor = r._new_replay(policy_id)
+        actor = r.replace_replay(policy_id)  # the old one killed, the new one installed
         self._replays_rebuilt_at = time.monotonic()
         reader = self._checkpoint_reader()
         if reader is not None and reader.meta.get("replay_saved"):

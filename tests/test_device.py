@@ -178,8 +178,8 @@ def test_ray_actors_are_created_with_the_placement_resources(monkeypatch):
     monkeypatch.setattr(ray_runtime, "LearnerActor", FakeActor("learner"))
     cfg = load_config(PoolConfig, PAPER, overrides=["ray.worker_num_gpus=0.5", "ray.worker_num_cpus=2"])
     runner = types.SimpleNamespace(cfg=cfg, replays={0: None}, store=None, resumes=0, dims=None)
-    ray_runtime.RayRunner._new_worker(runner, 0)
-    ray_runtime.RayRunner._new_learner(runner, 0)
+    ray_runtime.RayRunner.new_worker(runner, 0)
+    ray_runtime.RayRunner.new_learner(runner, 0)
     assert asked["worker"]["num_cpus"] == 2 and asked["worker"]["num_gpus"] == 0.5
     assert asked["learner"]["num_cpus"] == 4 and asked["learner"]["num_gpus"] == 1
 

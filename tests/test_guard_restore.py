@@ -104,6 +104,54 @@ def test_best_eval_floor_rule_matches_the_hand_worked_table():
     assert g.updates_lost == 20 and g.best == 4.0
 
 
+# floor 'fixed' at 5, patience 1, alpha 4, alpha_cut 0.25, alpha_regrow 2, no ramp: each check
+# that meets the floor after arming doubles the scale (capped at 1), each restore quarters it.
+#
+# check update  E    met  restore  scale before -> after        weight = 4 x scale
+#  1     10     6.0  yes  -        1 (arms: no regrowth)         4
+#  2     20     6.0  yes  -        1 -> min(1, 2) = 1            4
+#  3     30     1.0  no   yes      1 -> 0.25                     1
+#  4     40     6.0  yes  -        0.25 -> 0.5                   2
+#  5     50     1.0  no   yes      0.5 -> 0.125                  0.5
+#  6     60     6.0  yes  -        0.125 -> 0.25                 1
+#  7     70     6.0  yes  -        0.25 -> 0.5                   2
+#  8     80     6.0  yes  -        0.5 -> 1                      4
+#  9     90     6.0  yes  -        1 -> 1 (cap)                  4
+REGROW = dataclasses.replace(FIXED, patience=1, alpha_cut=0.25, alpha_regrow=2.0)
+REGROW_ROWS = [  # (update, E, restore, weight)
+    (10, 6.0, False, 4.0), (20, 6.0, False, 4.0), (30, 1.0, True, 1.0), (40, 6.0, False, 2.0),
+    (50, 1.0, True, 0.5), (60, 6.0, False, 1.0), (70, 6.0, False, 2.0), (80, 6.0, False, 4.0),
+    (90, 6.0, False, 4.0),
+]
+
+
+def test_alpha_regrowth_matches_the_hand_worked_table():
+    g = RestoreGuard(REGROW, alpha=4.0)
+    for update, e, restore, weight in REGROW_ROWS:
+        d = g.check(e, update)
+        assert (d.restore, d.weight, g.weight) == (restore, weight, weight), update
+    assert g.restores == 2
+    # resumed mid-way, it continues exactly; a state saved before the field existed has no
+    # scale and resumes at alpha_cut^restores
+    a, b = RestoreGuard(REGROW, alpha=4.0), RestoreGuard(REGROW, alpha=4.0)
+    for row in REGROW_ROWS[:5]:
+        a.check(row[1], row[0])
+    state = a.state_dict()
+    b.load_state_dict(state)
+    assert [a.check(r[1], r[0]) for r in REGROW_ROWS[5:]] == [b.check(r[1], r[0]) for r in REGROW_ROWS[5:]]
+    old = {k: v for k, v in state.items() if k != "scale"}
+    c = RestoreGuard(REGROW, alpha=4.0)
+    c.load_state_dict(old)
+    assert c.weight == 4.0 * 0.25 ** 2
+
+
+def test_without_regrowth_the_weight_is_alpha_times_cut_to_the_restores():
+    g = RestoreGuard(dataclasses.replace(FIXED, patience=1, alpha_cut=0.3), alpha=5.0)
+    for k, (update, e) in enumerate([(10, 6.0), (20, 1.0), (30, 6.0), (40, 1.0), (50, 6.0), (60, 1.0)]):
+        g.check(e, update)
+        assert g.weight == pytest.approx(5.0 * 0.3 ** g.restores, rel=1e-12), k
+
+
 def test_rule_state_round_trip_continues_exactly():
     a = RestoreGuard(FIXED, alpha=1.0)
     for row in FIXED_ROWS[:7]:
@@ -127,6 +175,8 @@ def test_rule_state_round_trip_continues_exactly():
     ({"patience": 0}, "patience: must be >= 1, got 0"),
     ({"alpha_cut": 0.0}, "alpha_cut: must be in (0, 1], got 0.0"),
     ({"alpha_cut": 1.5}, "alpha_cut: must be in (0, 1], got 1.5"),
+    ({"alpha_regrow": 0.5}, "alpha_regrow: must be finite and >= 1, got 0.5"),
+    ({"alpha_regrow": float("inf")}, "alpha_regrow: must be finite and >= 1, got inf"),
     ({"eval_seed": -1}, "eval_seed: must be in [0, 2^32 - 1], got -1"),
 ])
 def test_config_checks_name_the_key(overrides, message):

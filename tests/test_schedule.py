@@ -262,10 +262,12 @@ def test_ray_scheduling_table():
         got = tuple(coord.updates_allowed(p) for p in (0, 1, 2))
         assert got == allowed and tuple(coord.in_flight[p] for p in (0, 1, 2)) == in_flight, (op, got)
     assert coord.updates == {0: 1, 1: 2, 2: 1} and coord.sampled == {0: 2, 1: 4, 2: 2}
-    # a member held by samples per insert says so; the BR held only by its calls in flight
-    # still may update (the room is what is gone)
+    # a member held by samples per insert says so, and so does a BR whose ratio room its
+    # calls in flight have taken (in flight counts the same way for both bounds)
     coord.reserve(0, 2)
     assert coord.updates_allowed(0) == 0 and coord.blocked[0] == "samples_per_insert"
+    coord.reserve(2, 1)
+    assert not coord.may_update(2) and coord.blocked[2] == "br_ratio"
 
 
 def test_ray_reservations_are_checked_and_not_checkpointed():

@@ -27,14 +27,15 @@ only places the same objects on processes, with proxies that make the calls remo
             for (policy_id, kind), group in route(episodes).items():
                 buffers[policy_id].add(group)                # SP -> SPB_i; XP -> XPB_i, XPB_BR
             coordinator.record_rollout(stats)
-        ready = [p for p in policy_ids if coordinator.may_update(p) and buffers[p].can_sample()]
-        for policy_id in ready:                              # repeated while any is ready
-            result = trainers[policy_id].train(1)            # pbt.trainer.PolicyTrainer
-            coordinator.record_update(policy_id, result.num_updates, result.sampled)
+        for ready in coordinator.serial_round():             # passes, while any may update
+            for policy_id in ready:
+                result = trainers[policy_id].train(1)        # pbt.trainer.PolicyTrainer
+                coordinator.record_update(policy_id, result.num_updates, result.sampled)
 
 and one `PolicyTrainer.train` step is::
 
     sp, xp = replay.sample()                                 # Replay -> Batch, Batch | None
+                                                             # (None: too few stored, stop)
     extras = learner.update(sp, xp, member_snapshots)        # Learner
     replay.update_priorities(sample_key(sp), extras["sp_priorities"],
                              sample_key(xp), extras.get("xp_priorities"))
@@ -470,7 +471,11 @@ class Replay(Protocol):
 
     def sample(self) -> tuple[Batch, Batch | None] | None:
         """(SP batch, XP batch or None where the policy trains on no XP), or None while a
-        buffer holds less than a batch."""
+        buffer holds fewer episodes than its batch: then nothing is drawn (no random draw, no
+        sample counted), and the caller stops and asks again later (`PolicyTrainer.train`
+        ends its call early). The coordinator's warm-up (`Coordinator.may_update`) keeps the
+        runtimes from asking before the buffers hold a batch, so None is the fallback for a
+        replay rebuilt or restored behind the coordinator's counts, not a gate to check first."""
         ...
 
     def update_priorities(self, sp: tuple[np.ndarray, np.ndarray], sp_prio: np.ndarray,
