@@ -199,7 +199,8 @@ class FlowConfig:
     br_updates_per_member_update: float = 1.0
     """BR updates allowed per update of the slowest learning member (Algorithm 1: one BR
     update per round of member updates): the BR's updates, those of its calls in flight
-    included, stay <= this x the slowest member's + `BR_LEAD` (1). <= 0 removes the bound."""
+    included, stay <= this x the slowest member's (so with 1 the BR's k-th update waits for the
+    slowest member's k-th). <= 0 removes the bound."""
     br_max_staleness: int = 100
     """Largest allowed gap, in member updates, between a member's latest published snapshot and
     the newest snapshot of that member that played in the BR's XP data; the BR waits while any
@@ -249,15 +250,6 @@ def weighted_cycle(weights: list[tuple[Match, float]], length: int) -> list[Matc
         out.append(items[best][0])
     return out
 
-
-# How far the BR may run past its ratio bound, in updates: its updates (calls in flight
-# counted) stay <= br_updates_per_member_update x (the slowest member's updates) + BR_LEAD.
-# With 1, the BR's k-th update may run beside the members' k-th, before the slowest of them
-# has finished it (a serial pass decides before any of its updates runs), as in Algorithm 1's
-# round; it also lets the BR end a run one update past ratio x slowest. 0 would be the bound
-# exactly, but changes the results of serial runs (both tests/test_digest.py runs end with the
-# BR one update behind where it ends now), so it waits for a deliberate re-pin.
-BR_LEAD = 1
 
 # The serial runtime's safety net: most passes of updates in one round (`serial_round`). Each
 # pass draws at least one batch per ready learner, so the samples-per-insert bounds end a round
@@ -453,9 +445,10 @@ class Coordinator:
             ratio = self.flow.br_updates_per_member_update
             slowest = self._slowest_member()
             if ratio > 0 and slowest is not None:
-                # BR updates (calls in flight included) + k <= ratio x slowest + BR_LEAD
+                # BR updates (calls in flight included) + k <= ratio x slowest, exactly: the
+                # BR's k-th update waits until the slowest member has finished its k-th
                 done = self.updates[policy_id] + self.in_flight[policy_id]
-                room = min(room, _fit(done, 1, ratio * slowest + BR_LEAD))
+                room = min(room, _fit(done, 1, ratio * slowest))
                 if room < 1:
                     return self._block(policy_id, "br_ratio")
             stale = self.member_staleness()

@@ -47,9 +47,13 @@ RUNS = {
 # and XP batches together (`R2D2Learner._joint_forward`), which changes the float order of the
 # batched GEMMs and of the weight gradients' sums; tests/test_learner_joint.py shows losses,
 # priorities and gradients agree with separate passes to float32 rounding (1e-5 relative).
+# Re-pinned for issue 18 B1, the exact BR ratio bound (no BR_LEAD): the BR's k-th update waits
+# for the slowest member's k-th, so it sits out the first pass of the first learning round and
+# ends one update behind; every member pass and every round's inserts are unchanged, final
+# updates m0/m1/BR 28/28/29 -> 28/28/28 (hanabi), 24/24/25 -> 24/24/24 (signal).
 DIGESTS = {
-    "hanabi": "6465cbe063a41ebc0d7f033894ecf3274d62129067cd9da2680ebedb0191d51e",
-    "signal": "11f7478fff4da52513048353e99d6dc8683daa71ca7ca2ff61d43203a87b5501",
+    "hanabi": "737f806dd1895ebeec7ba26b710d9a97e527f37fc7ad83290ed2599678b9f76c",
+    "signal": "0d4a557a66a259acecac76132874374422afc205ad1500799c4aa22255b7c810",
 }
 
 

@@ -17,7 +17,6 @@ from pbt.builder import make_buffers
 from pbt.pool_config import PoolConfig
 from pbt.runner import SerialRunner
 from pbt.schedule import (
-    BR_LEAD,
     MATCH_CYCLE_MAX,
     SERIAL_MAX_PASSES,
     Coordinator,
@@ -73,7 +72,7 @@ def _reference_allowed(c: Coordinator, p: int, cap: int) -> int:
             break
         br_updates = c.updates[p] + c.in_flight[p] + k + 1
         if (p == c.br and c.flow.br_updates_per_member_update > 0 and learning
-                and br_updates > c.flow.br_updates_per_member_update * min(learning) + BR_LEAD):
+                and br_updates > c.flow.br_updates_per_member_update * min(learning)):
             break
         k += 1
     return k
@@ -107,7 +106,7 @@ def test_bounds_match_a_plain_loop_on_random_states():
 def test_ray_driver_never_breaks_a_bound():
     """A random Ray-like driver (decide, reserve, then settle / short settle / cancel in any
     order, rollouts landing between): after every step the BR's updates, its calls in flight
-    counted, stay <= ratio x slowest member + BR_LEAD, and every learner's drawn plus reserved
+    counted, stay <= ratio x slowest member, and every learner's drawn plus reserved
     samples <= max_samples_per_insert x its inserts."""
     rng = np.random.default_rng(1)
     flow = FlowConfig(warmup_episodes=2, max_samples_per_insert=1.5, br_updates_per_member_update=1.0,
@@ -134,7 +133,7 @@ def test_ray_driver_never_breaks_a_bound():
                 done = int(rng.integers(0, k + 1))  # a call may stop early
                 coord.settle(p, k, coord.updates[p] + done, 2 * done)
         slowest = min(coord.updates[0], coord.updates[1])
-        assert coord.updates[2] + coord.in_flight[2] <= 1.0 * slowest + BR_LEAD
+        assert coord.updates[2] + coord.in_flight[2] <= 1.0 * slowest
         for p in coord.policy_ids:
             inserted = coord.inserted.get((p, "sp"), 0) + coord.inserted.get((p, "xp"), 0)
             assert coord.sampled[p] + 2 * coord.in_flight[p] <= 1.5 * inserted
@@ -155,24 +154,32 @@ def _run_round(coord: Coordinator, per_update: int) -> list[list[int]]:
 
 def test_serial_round_hand_worked():
     """1 member + BR, batches 1 SP + 1 XP, 1 sample per insert. Member: 2 SP + 2 XP = room for
-    2 updates. BR: 6 SP + 2 XP = room for 4, but ratio 1: it may be one update ahead of the
-    member's count at the start of each pass."""
+    2 updates. BR: 6 SP + 2 XP = room for 4, but ratio 1: its k-th update waits for the
+    member's k-th, counted at the start of each pass (a pass decides before any update runs),
+    so the BR is always one pass behind the member."""
     flow = FlowConfig(warmup_episodes=1, max_samples_per_insert=1.0, br_updates_per_member_update=1.0)
     coord = Coordinator(PopulationConfig(n_members=1, br_weighting="equal"), flow, 1, 1)
     _insert(coord, {0: 2, 1: 6}, {0: 2})
-    # pass 1: 0 <= 0 + 1, pass 2: 1 <= 1 + 1, pass 3: member at its bound, BR 2 <= 2 + 1
-    assert _run_round(coord, 2) == [[0, 1], [0, 1], [1]]
-    assert coord.updates == {0: 2, 1: 3} and coord.blocked == {0: "samples_per_insert", 1: "br_ratio"}
+    # BR's next update n+1 <= 1 x member's updates m at the pass start:
+    # pass 1 (m 0): BR 1 > 0 waits; pass 2 (m 1): 1 <= 1; pass 3: member at its bound (4 + 2 > 4),
+    # BR 2 <= 2; pass 4: BR 3 > 2, member still at its bound: no pass
+    assert _run_round(coord, 2) == [[0], [0, 1], [1]]
+    assert coord.updates == {0: 2, 1: 2} and coord.blocked == {0: "samples_per_insert", 1: "br_ratio"}
     _insert(coord, {0: 2}, {})  # room for the member's 3rd update (6 inserted: 6 >= 2 x 3)
-    # the BR's 4th waits a pass: decided before the member's 3rd, 4 > 2 + 1
+    # pass 1 (m 2): BR 3 > 2 waits; pass 2 (m 3): 3 <= 3, member at its bound (6 + 2 > 6);
+    # then BR 4 > 3: held by the ratio, though its samples allow one more (6 + 2 <= 8)
     assert _run_round(coord, 2) == [[0], [1]]
-    assert coord.updates == {0: 3, 1: 4} and coord.blocked[1] == "samples_per_insert"  # 8 of 8
+    assert coord.updates == {0: 3, 1: 3} and coord.blocked == {0: "samples_per_insert", 1: "br_ratio"}
+    _insert(coord, {0: 2}, {})  # room for the member's 4th (8 inserted)
+    # pass 1 (m 3): BR 4 > 3 waits; pass 2 (m 4): 4 <= 4 and 6 + 2 <= 8; then BR 8 + 2 > 8
+    assert _run_round(coord, 2) == [[0], [1]]
+    assert coord.updates == {0: 4, 1: 4} and coord.blocked[1] == "samples_per_insert"  # 8 of 8
 
 
 def _old_serial_round(c: Coordinator) -> list[list[int]]:
-    """The serial loop before issue 18 (pbt/runner.py), with its may_update inlined:
-    passes of every policy allowed by the bounds, decided before any of them updates; without
-    a samples-per-insert bound, one pass."""
+    """The serial loop before issue 18 (pbt/runner.py), with its may_update inlined and its
+    BR ratio bound made exact as issue 18 B1 asks: passes of every policy allowed by the
+    bounds, decided before any of them updates; without a samples-per-insert bound, one pass."""
     passes = []
     for _ in range(10_000):
         ready = []
@@ -188,7 +195,9 @@ def _old_serial_round(c: Coordinator) -> list[list[int]]:
             if p == c.br:
                 slowest = min(c.updates[i] for i in range(c.pop.n_members))
                 ratio = c.flow.br_updates_per_member_update
-                if ratio > 0 and c.updates[p] + 1 > ratio * slowest + 1:
+                # the old loop allowed ratio x slowest + 1; the bound is now exact (issue 18
+                # B1), the rest of the loop is as it was
+                if ratio > 0 and c.updates[p] + 1 > ratio * slowest:
                     continue
                 if any(s < 0 or s > c.flow.br_max_staleness for s in c.member_staleness().values()):
                     continue
@@ -205,8 +214,9 @@ def _old_serial_round(c: Coordinator) -> list[list[int]]:
 
 @pytest.mark.parametrize("spi, ratio", [(1.0, 1.0), (2.5, 1.0), (1.3, 0.5), (0.0, 1.0), (3.0, 2.0)])
 def test_serial_round_is_the_old_loop_without_min_samples(spi, ratio):
-    """min_samples_per_insert 0 (the default): the same passes as the loop it replaced, round
-    after round of random inserts (what keeps serial results, tests/test_digest.py, as they were)."""
+    """min_samples_per_insert 0 (the default): the same passes as the loop it replaced (with
+    the exact BR bound), round after round of random inserts: serial_round changes no serial
+    result beyond what the bound itself changes (tests/test_digest.py)."""
     rng = np.random.default_rng(int(spi * 10 + ratio))
     flow = FlowConfig(warmup_episodes=3, max_samples_per_insert=spi, br_updates_per_member_update=ratio,
                       br_max_staleness=1000)
@@ -283,7 +293,11 @@ def test_decide_applies_the_inflight_caps():
     _insert(coord, {0: 2, 1: 2, 2: 2}, {0: 2, 1: 2})
     d = coord.decide({0: 0, 1: 1, 2: 3}, {0: 1})
     assert d.rollouts == {0: 2, 1: 1, 2: 0}
-    assert d.updates == {1: 3, 2: 1}  # member 0 is at its cap (not asked); BR: 0 + 1 lead
+    # member 0 is at its cap (not asked); BR: 0 + 1 > 1 x 0, its 1st waits for the slowest's 1st
+    assert d.updates == {1: 3, 2: 0}
+    coord.record_update(0, 1, 2)
+    coord.record_update(1, 1, 2)
+    assert coord.decide({0: 0, 1: 1, 2: 3}, {0: 1}).updates == {1: 3, 2: 1}  # BR: 1 x 1 - 0
     # min_samples_per_insert holds every rollout call while a free learner is below it
     low = Coordinator(coord.pop, FlowConfig(warmup_episodes=1, max_samples_per_insert=10.0,
                                             min_samples_per_insert=1.0, br_max_staleness=1000), 1, 1)

@@ -66,12 +66,15 @@ def test_warmup_samples_per_insert_and_br_rules():
     assert coord.may_update(0)
     coord.record_update(0, 2, 4)
     assert not coord.may_update(0) and coord.blocked[0] == "samples_per_insert"
-    # BR: inserted 2 SP + 4 XP; ratio bound: updates <= 1 * min(member updates) + 1
-    assert coord.may_update(br)  # member 1 has 0 updates: BR may do its first
-    coord.record_update(br, 1, 4)
-    assert not coord.may_update(br) and coord.blocked[br] == "br_ratio"
+    # BR: inserted 2 SP + 4 XP; ratio bound: updates <= 1 * min(member updates), so its k-th
+    # update waits for the slowest member's k-th
+    assert not coord.may_update(br) and coord.blocked[br] == "br_ratio"  # member 1 has 0: 1 > 0
     coord.record_update(1, 1, 4)
-    assert coord.may_update(br)
+    assert coord.may_update(br)  # 1 <= 1
+    coord.record_update(br, 1, 4)
+    assert not coord.may_update(br) and coord.blocked[br] == "br_ratio"  # 2 > 1
+    coord.record_update(1, 2, 4)
+    assert coord.may_update(br)  # 2 <= min(2, 2)
     # staleness: member 0 publishes version 9 while the BR's XP data has member 0 at version 0
     coord.record_publish(0, 9)
     assert coord.member_staleness() == {0: 9, 1: 0}
@@ -237,20 +240,22 @@ def _ray_coord(cap: int = 2) -> Coordinator:
 # Each row: an operation of the driver, then updates_allowed() of (member0, member1, BR) and
 # the updates in flight of each. Inserted: members 3 SP + 3 XP = 6 (bound 6 samples = 3
 # updates); BR 3 SP + 6 XP = 9 (bound 9 samples = 4 updates); cap 2 updates per call.
-# BR ratio room = 1 * (slowest member's updates) + 1 - BR updates - BR updates in flight.
+# BR ratio room = 1 * (slowest member's updates) - BR updates - BR updates in flight (exact,
+# issue 18 B1: the BR's k-th update waits until the slowest member has finished its k-th; a
+# member's updates in flight are not finished, so they do not count for the slowest).
 RAY_TABLE = [
     # op                            allowed     in flight   why
-    (None,                          (2, 2, 1), (0, 0, 0)),  # cap 2 < room 3; BR: ratio room 1
-    (("reserve", 0, 2),             (1, 2, 1), (2, 0, 0)),  # m0: (6 - 2*2) // 2 = 1
-    (("reserve", 0, 1),             (0, 2, 1), (3, 0, 0)),  # m0: 6 committed, 6 + 2 > 6
-    (("settle", 0, 2, 1, 2),        (1, 2, 1), (1, 0, 0)),  # drew only 1 of 2: 2 + 1*2 = 4
-    (("cancel", 0, 1),              (2, 2, 1), (0, 0, 0)),  # m0: (6 - 2) // 2 = 2
-    (("reserve", 2, 1),             (2, 2, 0), (0, 0, 1)),  # BR: 0 + 1 - 0 - 1 = 0
-    (("reserve", 1, 2),             (2, 1, 0), (0, 2, 1)),  # m1: (6 - 4) // 2 = 1
-    (("settle", 1, 2, 2, 4),        (2, 1, 1), (0, 0, 1)),  # slowest 1: BR 1 + 1 - 0 - 1 = 1
-    (("settle", 2, 1, 1, 2),        (2, 1, 1), (0, 0, 0)),  # BR: 1 + 1 - 1 - 0 = 1
-    (("reserve", 2, 1),             (2, 1, 0), (0, 0, 1)),  # BR: 1 + 1 - 1 - 1 = 0
+    (None,                          (2, 2, 0), (0, 0, 0)),  # cap 2 < room 3; BR: 1*0 - 0 - 0 = 0
+    (("reserve", 0, 2),             (1, 2, 0), (2, 0, 0)),  # m0: (6 - 2*2) // 2 = 1
+    (("reserve", 0, 1),             (0, 2, 0), (3, 0, 0)),  # m0: 6 committed, 6 + 2 > 6
+    (("settle", 0, 2, 1, 2),        (1, 2, 0), (1, 0, 0)),  # drew only 1 of 2: 2 + 1*2 = 4; slowest m1 0
+    (("cancel", 0, 1),              (2, 2, 0), (0, 0, 0)),  # m0: (6 - 2) // 2 = 2
+    (("reserve", 1, 2),             (2, 1, 0), (0, 2, 0)),  # m1: (6 - 4) // 2 = 1; slowest still 0
+    (("settle", 1, 2, 2, 4),        (2, 1, 1), (0, 0, 0)),  # slowest m0 1: BR 1*1 - 0 - 0 = 1
+    (("reserve", 2, 1),             (2, 1, 0), (0, 0, 1)),  # BR: 1 - 0 - 1 = 0
     (("cancel", 2, 1),              (2, 1, 1), (0, 0, 0)),  # a lost call frees its room
+    (("reserve", 2, 1),             (2, 1, 0), (0, 0, 1)),  # BR: 1 - 0 - 1 = 0
+    (("settle", 2, 1, 1, 2),        (2, 1, 0), (0, 0, 0)),  # BR: 1 - 1 - 0 = 0
 ]
 
 
@@ -262,10 +267,15 @@ def test_ray_scheduling_table():
         got = tuple(coord.updates_allowed(p) for p in (0, 1, 2))
         assert got == allowed and tuple(coord.in_flight[p] for p in (0, 1, 2)) == in_flight, (op, got)
     assert coord.updates == {0: 1, 1: 2, 2: 1} and coord.sampled == {0: 2, 1: 4, 2: 2}
-    # a member held by samples per insert says so, and so does a BR whose ratio room its
-    # calls in flight have taken (in flight counts the same way for both bounds)
+    # a member held by samples per insert says so, and so does a BR at its ratio bound (m0's 2
+    # updates in flight are not done: the slowest is still m0 with 1)
     coord.reserve(0, 2)
     assert coord.updates_allowed(0) == 0 and coord.blocked[0] == "samples_per_insert"
+    assert not coord.may_update(2) and coord.blocked[2] == "br_ratio"
+    # once they are (m0 3, m1 2: slowest 2), the BR has room 2 - 1 = 1, which a call in flight
+    # takes (in flight counts the same way for both bounds)
+    coord.settle(0, 2, 3, 4)
+    assert coord.updates_allowed(2) == 1
     coord.reserve(2, 1)
     assert not coord.may_update(2) and coord.blocked[2] == "br_ratio"
 
@@ -291,7 +301,10 @@ def test_ray_cap_is_a_config_key():
     assert FlowConfig().max_updates_per_call == 8
     assert _ray_coord(cap=1).updates_allowed(0) == 1
     big = _ray_coord(cap=100)
-    assert big.updates_allowed(0) == 3 and big.updates_allowed(2) == 1  # room, not the cap
+    assert big.updates_allowed(0) == 3 and big.updates_allowed(2) == 0  # room, not the cap
+    big.record_update(0, 3, 0)
+    big.record_update(1, 3, 0)
+    assert big.updates_allowed(2) == 3  # BR ratio room 1 x 3 < samples room 9 // 2 = 4
     with pytest.raises(ConfigError) as info:
         from_dict(FlowConfig, {"max_updates_per_call": 0})
     assert info.value.key == "max_updates_per_call" and "\n" not in str(info.value)
@@ -323,20 +336,24 @@ def test_br_staleness_boundary(version, allowed):
 
 
 def test_br_waits_for_xp_data_of_every_member():
-    coord = Coordinator(PopulationConfig(n_members=2), FlowConfig(warmup_episodes=1, max_samples_per_insert=0.0), 1, 1)
+    # no ratio bound: the members have no updates, which would hold the BR first
+    coord = Coordinator(PopulationConfig(n_members=2), FlowConfig(warmup_episodes=1, max_samples_per_insert=0.0,
+                                                                  br_updates_per_member_update=0.0), 1, 1)
     coord.record_rollout(_stats([_ep((2, 2), "sp"), _ep((0, 2), "xp")]))
     assert coord.member_staleness() == {0: 0, 1: -1}
     assert not coord.may_update(2) and coord.blocked[2] == "member_staleness"
 
 
 @pytest.mark.parametrize("ratio, slowest, br_updates, allowed, room", [
-    (1.0, 2, 2, True, 1), (1.0, 2, 3, False, 0), (1.0, 0, 0, True, 1), (1.0, 0, 1, False, 0),
-    (0.5, 3, 1, True, 1), (0.5, 3, 2, False, 0), (2.0, 2, 4, True, 1), (2.0, 2, 5, False, 0),
-    (1.0, 5, 0, True, 6),
+    (1.0, 2, 1, True, 1), (1.0, 2, 2, False, 0), (1.0, 1, 0, True, 1), (1.0, 0, 0, False, 0),
+    (0.5, 3, 0, True, 1), (0.5, 3, 1, False, 0), (2.0, 2, 3, True, 1), (2.0, 2, 4, False, 0),
+    (1.0, 5, 0, True, 5),
 ])
 def test_br_ratio_boundary(ratio, slowest, br_updates, allowed, room):
-    """BR updates <= ratio * (slowest member's updates) + 1 after its next update; the room
-    of one call is what is left of that bound (int of it)."""
+    """BR updates <= ratio * (slowest member's updates) after its next update, exactly (issue
+    18 B1; at ratio 1 the BR's k-th update waits for the slowest member's k-th): 1 x 2 allows a
+    2nd, not a 3rd; 0 allows none; 0.5 x 3 = 1.5 a 1st, not a 2nd. The room of one call is what
+    is left of that bound (int of it)."""
     coord = _br_coord(br_updates_per_member_update=ratio, max_updates_per_call=100)
     coord.record_update(0, slowest, 0)
     coord.record_update(1, slowest + 7, 0)
