@@ -378,7 +378,7 @@ class RestoreGuard:
         if met:
             if not self.armed:
                 self.ramp_from = u
-            elif self.cfg.alpha_regrow != 1.0:
+            else:  # (alpha_regrow 1 leaves the scale as it is: it is <= 1)
                 self.scale = min(1.0, self.scale * self.cfg.alpha_regrow)
             self.below, self.armed, self.good_update = 0, True, u
         else:

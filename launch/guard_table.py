@@ -9,12 +9,17 @@ run's own final evaluation, TensorBoard `eval/sp/member<i>`), the population JSD
 restores and updates lost per member, its weight at the end, the member updates, and the share
 of the run's wall time spent in guard evaluations (`learner/guard_eval_s`). Then, per `--runs`
 group, the targets: every member's SP >= 0.9 x the baseline runs' mean member SP, and the
-mean JSD >= 2 x the baseline's. Prints markdown; reads only, trains nothing.
+mean JSD >= 2 x the baseline's, and the restores the group's runs logged (the runner's
+"guard: restored ..." lines in `<run>.log` beside each run directory, as launch/cpu_study.py
+writes them): how many, how many at the final check, and the quartiles of the member's full
+TrajeDi weight when the restore fired (alpha after the restore / `alpha_cut`) and of its greedy
+SP on the guard's decks then. Prints markdown; reads only, trains nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -46,6 +51,39 @@ def run_row(run: Path) -> dict[str, Any]:
         row["eval_s"].append(final_scalar(run, f"learner/guard_eval_s/member{i}"))
     row["jsd"] = final_scalar(run, "trajedi/jsd_mean")
     return row
+
+
+RESTORE_LINE = re.compile(r"guard: restored the last good snapshot at update \d+( \(final check\))? "
+                          r"\(greedy SP (?P<sp>-?[0-9.]+) < floor .*?alpha now (?P<alpha>[0-9.e+-]+),")
+
+
+def restore_events(run: Path) -> list[dict[str, float]]:
+    """The restores `run` logged: per restore the greedy SP at it, the member's full weight
+    before it (alpha after / alpha_cut) and whether it came at the final check. [] when the run
+    has no `<run>.log` beside it."""
+    log = run.parent / f"{run.name}.log"
+    if not log.exists():
+        return []
+    ckpt = open_checkpoint(latest_checkpoint(run))
+    return parse_restores(log.read_text(errors="replace"),
+                          float(ckpt.config["learner"]["trajedi"]["guard"]["alpha_cut"]))
+
+
+def parse_restores(text: str, alpha_cut: float) -> list[dict[str, float]]:
+    """The restore lines of a run's log `text` (see `restore_events`)."""
+    events = []
+    for line in text.splitlines():
+        m = RESTORE_LINE.search(line)
+        if m:
+            events.append({"sp": float(m["sp"]), "weight": float(m["alpha"]) / alpha_cut,
+                           "final": float(m.group(1) is not None)})
+    return events
+
+
+def _quartiles(xs: list[float]) -> str:
+    import numpy as np
+    q = np.percentile(np.asarray(xs), [25, 50, 75]) if xs else None
+    return "-" if q is None else f"{q[1]:.2f} (quartiles {q[0]:.2f}-{q[2]:.2f})"
 
 
 def _f(x: float | None, nd: int = 2) -> str:
@@ -100,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{_f(None if not (jsd and base_jsd) else jsd / base_jsd)}x the baseline -> "
               f"{'met' if jsd_ok else 'NOT met'}; restores per run {restores}, updates lost per "
               f"run {lost}")
+        events = [e for r in g for e in restore_events(Path(r["run"]))]
+        if events:
+            print(f"  logged restores {len(events)} ({int(sum(e['final'] for e in events))} at the "
+                  f"final check); weight at a restore: median {_quartiles([e['weight'] for e in events])}; "
+                  f"greedy SP at a restore: median {_quartiles([e['sp'] for e in events])}")
     return 0
 
 
