@@ -209,13 +209,17 @@ class SignalGameVecEnv:
 
     # ------------------------------------------------------------------ games
 
-    def _new_games(self, games: np.ndarray) -> None:
-        """Fresh games in slots `games` (ascending): cards from each slot's generator, then
-        the Other-Play permutations from the env's generator."""
+    def _new_games(self, games: np.ndarray, cards: np.ndarray | None = None) -> None:
+        """Fresh games in slots `games` (ascending): cards from each slot's generator (or
+        `cards` [len(games), rounds], drawing none), then the Other-Play permutations from the
+        env's generator."""
         if games.size == 0:
             return
-        for g in games.tolist():
-            self._cards[g] = self._game_rngs[g].integers(0, self.num_cards, size=self.rounds)
+        if cards is not None:
+            self._cards[games] = cards
+        else:
+            for g in games.tolist():
+                self._cards[g] = self._game_rngs[g].integers(0, self.num_cards, size=self.rounds)
         self._t[games] = 0
         self._signal[games] = -1
         self._last_actor[games] = -1
@@ -240,6 +244,26 @@ class SignalGameVecEnv:
             raise RuntimeError("SignalGameVecEnv.reset: the env is closed")
         N = self.num_games
         self._new_games(self._arange)
+        return self._output(np.zeros(N, np.float32), np.zeros(N, bool), np.zeros(N, np.int32),
+                            self._perms[self._perm_id].astype(np.int8))
+
+    def reset_with_cards(self, cards: np.ndarray) -> StepOutput:
+        """Start a new game in every slot with the given cards instead of drawn ones, for exact
+        enumeration (`pbt.signal_exact`): ``cards`` [N, rounds] ints in [0, num_cards), row g
+        the cards of slot g's rounds. The slots' card generators are not advanced (games that
+        `step` starts later draw as they would have); with Other-Play on, the permutations are
+        drawn as in `reset`. Raises ValueError on a wrong shape or an out-of-range card."""
+        c = np.asarray(cards)
+        if c.shape != (self.num_games, self.rounds) or not np.issubdtype(c.dtype, np.integer):
+            raise ValueError(f"SignalGameVecEnv.reset_with_cards: cards must be an int array of "
+                             f"shape [{self.num_games}, {self.rounds}], got {c.dtype} {list(c.shape)}")
+        if c.size and (c.min() < 0 or c.max() >= self.num_cards):
+            raise ValueError(f"SignalGameVecEnv.reset_with_cards: cards must be in "
+                             f"[0, {self.num_cards}), got values in [{c.min()}, {c.max()}]")
+        if self._closed:
+            raise RuntimeError("SignalGameVecEnv.reset_with_cards: the env is closed")
+        N = self.num_games
+        self._new_games(self._arange, cards=c.astype(np.int64))
         return self._output(np.zeros(N, np.float32), np.zeros(N, bool), np.zeros(N, np.int32),
                             self._perms[self._perm_id].astype(np.int8))
 

@@ -13,7 +13,10 @@ mean JSD >= 2 x the baseline's, and the restores the group's runs logged (the ru
 "guard: restored ..." lines in `<run>.log` beside each run directory, as launch/cpu_study.py
 writes them): how many, how many at the final check, and the quartiles of the member's full
 TrajeDi weight when the restore fired (alpha after the restore / `alpha_cut`) and of its greedy
-SP on the guard's decks then. Prints markdown; reads only, trains nothing.
+SP on the guard's decks then. On the signalling game (configs/zsc) also the exact figures of
+the final members by enumeration (`pbt.signal_exact`): their population JSD_gamma and greedy SP,
+with no sampling noise (the logged JSD is one replay batch's estimate), and the targets on them.
+Prints markdown; reads only, trains nothing.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ sys.path.insert(0, str(REPO))
 
 from pbt.checkpoint import latest_checkpoint, open_checkpoint  # noqa: E402
 from pbt.ladder import final_scalar, mean_se  # noqa: E402
+from pbt.signal_exact import run_figures  # noqa: E402
 
 
 def run_row(run: Path) -> dict[str, Any]:
@@ -50,6 +54,9 @@ def run_row(run: Path) -> dict[str, Any]:
         row["weight"].append(final_scalar(run, f"trajedi/alpha_eff/member{i}"))
         row["eval_s"].append(final_scalar(run, f"learner/guard_eval_s/member{i}"))
     row["jsd"] = final_scalar(run, "trajedi/jsd_mean")
+    exact = run_figures(run)  # None off the signalling game
+    row["exact_jsd"] = None if exact is None else exact.jsd
+    row["exact_sp"] = None if exact is None else exact.greedy_sp
     return row
 
 
@@ -95,20 +102,37 @@ def _ints(xs: list[int | None]) -> str:
 
 
 def print_rows(rows: list[dict[str, Any]]) -> None:
-    print("| run | alpha | guard | members' greedy SP | JSD | restores | updates lost | member "
-          "updates | alpha_eff at end | guard eval share of wall time |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| run | alpha | guard | members' greedy SP | JSD | exact greedy SP | exact JSD | restores "
+          "| updates lost | member updates | alpha_eff at end | guard eval share of wall time |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         evals = [e for e in r["eval_s"] if e is not None]
         share = (sum(evals) / r["elapsed_s"]) if evals and r["elapsed_s"] > 0 else None
         print(f"| {Path(r['run']).parent.name}/{Path(r['run']).name} | {r['alpha']:g} | {r['mode']} "
-              f"| {' / '.join(_f(s) for s in r['sp'])} | {_f(r['jsd'], 3)} | {_ints(r['restores'])} "
+              f"| {' / '.join(_f(s) for s in r['sp'])} | {_f(r['jsd'], 3)} "
+              f"| {'-' if r['exact_sp'] is None else ' / '.join(_f(s) for s in r['exact_sp'])} "
+              f"| {_f(r['exact_jsd'], 3)} | {_ints(r['restores'])} "
               f"| {_ints(r['lost'])} | {_ints(r['updates'])} "
               f"| {' / '.join(_f(w, 4) for w in r['weight'])} | {_f(share, 3)} |")
 
 
 def _mean(xs: list[float]) -> float | None:
     return mean_se(xs)[0]
+
+
+def target_line(g: list[dict[str, Any]], sp_key: str, jsd_key: str, base_sp: float | None,
+                base_jsd: float | None) -> str:
+    """Issue 22's two targets for one group of runs: every member's SP >= 0.9 x the baseline's
+    mean member SP, and the group's mean JSD (+- its SE over runs) >= 2 x the baseline's."""
+    sps = [s for r in g for s in r[sp_key] if s is not None]
+    jsd, se = mean_se([r[jsd_key] for r in g if r[jsd_key] is not None])
+    sp_ok = base_sp is not None and bool(sps) and min(sps) >= 0.9 * base_sp
+    jsd_ok = base_jsd is not None and jsd is not None and jsd >= 2 * base_jsd
+    alpha = g[0]["alpha"] if g else float("nan")
+    ratio = None if not (jsd and base_jsd) else jsd / base_jsd
+    return (f"alpha {alpha:g}: lowest member SP {_f(min(sps) if sps else None)} -> "
+            f"{'met' if sp_ok else 'NOT met'}; mean JSD {_f(jsd, 3)} +- {_f(se, 3)} = "
+            f"{_f(ratio)}x the baseline -> {'met' if jsd_ok else 'NOT met'}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,23 +145,22 @@ def main(argv: list[str] | None = None) -> int:
     base = [run_row(r) for r in args.baseline]
     groups = [[run_row(r) for r in group] for group in args.runs]
     print_rows(base + [r for g in groups for r in g])
-    base_sp = _mean([s for r in base for s in r["sp"] if s is not None])
-    base_jsd = _mean([r["jsd"] for r in base if r["jsd"] is not None])
-    print(f"\nbaseline: mean member SP {_f(base_sp)} (floor of the target 0.9 x = "
-          f"{_f(None if base_sp is None else 0.9 * base_sp)}), mean JSD {_f(base_jsd, 3)}")
+    exact = all(r["exact_sp"] is not None for r in base + [r for g in groups for r in g])
+    kinds = [("evaluated SP, logged JSD", "sp", "jsd")] + (
+        [("exact SP and JSD", "exact_sp", "exact_jsd")] if exact else [])
+    for label, sp_key, jsd_key in kinds:
+        base_sp = _mean([s for r in base for s in r[sp_key] if s is not None])
+        base_jsd, base_se = mean_se([r[jsd_key] for r in base if r[jsd_key] is not None])
+        print(f"\n{label}. baseline: mean member SP {_f(base_sp)} (floor of the target 0.9 x = "
+              f"{_f(None if base_sp is None else 0.9 * base_sp)}), mean JSD {_f(base_jsd, 3)} "
+              f"+- {_f(base_se, 3)}")
+        for g in groups:
+            print(target_line(g, sp_key, jsd_key, base_sp, base_jsd))
     for g in groups:
-        sps = [s for r in g for s in r["sp"] if s is not None]
-        jsd = _mean([r["jsd"] for r in g if r["jsd"] is not None])
         restores = [sum(x for x in r["restores"] if x is not None) for r in g]
         lost = [sum(x for x in r["lost"] if x is not None) for r in g]
-        sp_ok = base_sp is not None and bool(sps) and min(sps) >= 0.9 * base_sp
-        jsd_ok = base_jsd is not None and jsd is not None and jsd >= 2 * base_jsd
         alpha = g[0]["alpha"] if g else float("nan")
-        print(f"alpha {alpha:g}: lowest member SP {_f(min(sps) if sps else None)} -> "
-              f"{'met' if sp_ok else 'NOT met'}; mean JSD {_f(jsd, 3)} = "
-              f"{_f(None if not (jsd and base_jsd) else jsd / base_jsd)}x the baseline -> "
-              f"{'met' if jsd_ok else 'NOT met'}; restores per run {restores}, updates lost per "
-              f"run {lost}")
+        print(f"alpha {alpha:g}: restores per run {restores}, updates lost per run {lost}")
         events = [e for r in g for e in restore_events(Path(r["run"]))]
         if events:
             print(f"  logged restores {len(events)} ({int(sum(e['final'] for e in events))} at the "

@@ -241,21 +241,29 @@ def jsd_gamma(game: EnumGame, members: Sequence[np.ndarray], gamma: float) -> fl
     against it): (1/n) sum_i sum_tau P(tau | pi_i) (1/T(tau)) sum_t (log delta_i,t -
     log delta_hat_t), log delta_j,t = sum_t' gamma^|t - t'| log p_j,t' (0^0 = 1).
     """
+    if len(members) < 2:
+        raise ValueError(f"jsd_gamma needs at least 2 members, got {len(members)}")
+    return jsd_gamma_logs(log_step_probs(game, members), game.mask, game.env_prob, gamma)
+
+
+def jsd_gamma_logs(lp: np.ndarray, mask: np.ndarray, env_prob: np.ndarray, gamma: float) -> float:
+    """`jsd_gamma` from the members' step log-probabilities lp [n, K, T] (0 on padding) of a
+    game's K trajectories, with mask [K, T] and chance probabilities env_prob [K]: for policies
+    that are not tables, e.g. networks driven through every trajectory (`pbt.signal_exact`)."""
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-    n = len(members)
+    n = lp.shape[0]
     if n < 2:
         raise ValueError(f"jsd_gamma needs at least 2 members, got {n}")
-    lp = log_step_probs(game, members)                           # [n, K, T]
     T = lp.shape[2]
     d = np.abs(np.arange(T)[:, None] - np.arange(T)[None, :])
     kern = np.where(d == 0, 1.0, gamma ** np.maximum(d, 1) if gamma > 0 else 0.0)  # [T, T]
     ld = np.einsum("nks,ts->nkt", lp, kern)                      # [n, K, T] log delta_j,t
     m = ld.max(axis=0)
     ldhat = m + np.log(np.exp(ld - m).sum(axis=0)) - math.log(n)  # [K, T]
-    length = game.mask.sum(axis=1)                               # [K]
-    terms = ((ld - ldhat) * game.mask).sum(axis=2) / np.maximum(length, 1)   # [n, K]
-    weight = game.env_prob[None, :] * np.exp(lp.sum(axis=2))      # [n, K] P(tau | pi_i)
+    length = mask.sum(axis=1)                                    # [K]
+    terms = ((ld - ldhat) * mask).sum(axis=2) / np.maximum(length, 1)   # [n, K]
+    weight = env_prob[None, :] * np.exp(lp.sum(axis=2))           # [n, K] P(tau | pi_i)
     return float((weight * terms).sum() / n)
 
 
