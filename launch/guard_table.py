@@ -35,9 +35,16 @@ from pbt.ladder import final_scalar, mean_se  # noqa: E402
 from pbt.signal_exact import run_figures  # noqa: E402
 
 
+def _checkpoint(run: Path) -> Path:
+    ckpt = latest_checkpoint(run)
+    if ckpt is None:
+        raise SystemExit(f"guard_table: {run}: no checkpoint found (not a finished run directory)")
+    return ckpt
+
+
 def run_row(run: Path) -> dict[str, Any]:
     """The figures of one finished run (see the module docstring)."""
-    ckpt = open_checkpoint(latest_checkpoint(run))
+    ckpt = open_checkpoint(_checkpoint(run))
     n = int(ckpt.config["population"]["n_members"])
     row: dict[str, Any] = {"run": str(run), "alpha": float(ckpt.config["learner"]["trajedi"]["alpha"]),
                            "mode": ckpt.config["learner"]["trajedi"]["guard"]["mode"],
@@ -71,7 +78,7 @@ def restore_events(run: Path) -> list[dict[str, float]]:
     log = run.parent / f"{run.name}.log"
     if not log.exists():
         return []
-    ckpt = open_checkpoint(latest_checkpoint(run))
+    ckpt = open_checkpoint(_checkpoint(run))
     return parse_restores(log.read_text(errors="replace"),
                           float(ckpt.config["learner"]["trajedi"]["guard"]["alpha_cut"]))
 

@@ -13,7 +13,7 @@ From these, with no sampling noise:
 
 - the population JSD_gamma of eq. 5 (`pbt.eq7.jsd_gamma_logs`), the quantity the learners'
   TensorBoard `trajedi/jsd_mean` estimates from one replay batch (its last logged value is
-  one noisy draw: it ranges over 0.00-0.19 within a run's last 15 logs on configs/zsc);
+  one noisy draw, and can be negative);
 - each member's greedy self-play score (the sum over the trajectories every one of whose
   moves is greedy, of chance x return), what the final evaluation estimates from 500 games;
 - each member's softmax self-play score.
