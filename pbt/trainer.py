@@ -67,6 +67,15 @@ def greedy_sp_eval(cfg: PoolConfig, policy_id: int) -> Callable[[Mapping[str, An
     return evaluate
 
 
+def restore_message(update: int, final: bool, estimate: float, floor: float, lost: int,
+                    restores: int, alpha: float, ramp_updates: int) -> str:
+    """The log line of one restore (launch/guard_table.py parses it back: `parse_restores`)."""
+    return (f"guard: restored the last good snapshot at update {update}"
+            f"{' (final check)' if final else ''} (greedy SP {estimate:.2f} < floor {floor:.2f}; "
+            f"{lost} updates undone; restore {restores}, alpha now {alpha:.4g}, ramped in over "
+            f"{ramp_updates} updates)")
+
+
 def scalar_extras(extras: Mapping[str, Any]) -> dict[str, float]:
     """The numeric scalars of a learner's extras, as floats (no arrays, no flags)."""
     return {k: float(v) for k, v in extras.items()
@@ -196,9 +205,7 @@ class PolicyTrainer:
         lost = int(g.pop("updates_lost_now"))
         extras.update(g, guard_eval_s=self.guard_eval_s)
         if restored:
-            events.append(f"guard: restored the last good snapshot at update {learner.num_updates}"
-                          f"{' (final check)' if final else ''} (greedy SP {estimate:.2f} < floor "
-                          f"{g['guard_reference']:.2f}; {lost} updates undone; restore "
-                          f"{int(g['guard_restores'])}, alpha now {g['guard_alpha']:.4g}, ramped "
-                          f"in over {learner.restorer.cfg.ramp_updates} updates)")
+            events.append(restore_message(learner.num_updates, final, estimate,
+                                          g["guard_reference"], lost, int(g["guard_restores"]),
+                                          g["guard_alpha"], learner.restorer.cfg.ramp_updates))
         return restored

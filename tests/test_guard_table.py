@@ -9,12 +9,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "launch"))
 
 import guard_table  # noqa: E402
 
-# two lines as PolicyTrainer writes them (pbt/trainer.py `_guard_check`), between other output
-LOG = """[0:01:00] steps 1,000 | updates member0 500
-member0: guard: restored the last good snapshot at update 550 (greedy SP 0.75 < floor 6.40; 100 updates undone; restore 1, alpha now 0.5, ramped in over 200 updates)
-member1: guard: restored the last good snapshot at update 3177 (final check) (greedy SP -0.38 < floor 6.40; 77 updates undone; restore 8, alpha now 4.914e-05, ramped in over 200 updates)
-eval: eval/sp/member0 7.62
-"""
+from pbt.trainer import restore_message  # noqa: E402
+
+# two lines made by the trainer's own formatter (pbt/trainer.py `restore_message`, what
+# PolicyTrainer logs at a restore), between other output
+LOG = ("[0:01:00] steps 1,000 | updates member0 500\n"
+       f"member0: {restore_message(550, False, 0.75, 6.4, 100, 1, 0.5, 200)}\n"
+       f"member1: {restore_message(3177, True, -0.38, 6.4, 77, 8, 4.914e-05, 200)}\n"
+       "eval: eval/sp/member0 7.62\n")
 
 
 def test_parse_restores_reads_sp_weight_and_final_check():
@@ -24,3 +26,13 @@ def test_parse_restores_reads_sp_weight_and_final_check():
     # the weight before a restore is the alpha after it over the cut
     assert abs(events[0]["weight"] - 5.0) < 1e-12 and abs(events[1]["weight"] - 4.914e-04) < 1e-15
     assert guard_table.parse_restores("no restores here\n", alpha_cut=0.5) == []
+
+
+def test_target_line_applies_both_targets_by_hand():
+    g = [{"alpha": 1.0, "sp": [6.5, 7.0], "jsd": 0.04}, {"alpha": 1.0, "sp": [7.2, 6.4], "jsd": 0.06}]
+    # floor 0.9 x 7.0 = 6.3 <= 6.4; mean JSD 0.05 = 2.5 x 0.02, SE std([0.04, 0.06]) / sqrt 2 = 0.01
+    line = guard_table.target_line(g, "sp", "jsd", base_sp=7.0, base_jsd=0.02)
+    assert "lowest member SP 6.40 -> met" in line
+    assert "mean JSD 0.050 +- 0.010 = 2.50x the baseline -> met" in line
+    line = guard_table.target_line(g, "sp", "jsd", base_sp=7.2, base_jsd=0.03)  # floor 6.48 > 6.4
+    assert "6.40 -> NOT met" in line and "1.67x the baseline -> NOT met" in line
