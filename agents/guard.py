@@ -101,13 +101,20 @@ class TrajediGuardConfig:
     """Normaliser of the slack, so `lr` is scale-free: null = |J_ref| (the relative margin;
     floored at 1e-8), or a fixed finite > 0 return scale such as the game's perfect score."""
 
-    floor: Literal["fixed", "best_eval"] = "fixed"
+    floor: Literal["fixed", "best_eval", "curve"] = "fixed"
     """'restore': the floor of the greedy evaluation. 'fixed': `floor_value`, an absolute score
     set from outside the run (e.g. 0.9 x the alpha-0 pool's mean member SP), so it cannot
     drift; 'best_eval': (1 - tolerance) x the best greedy evaluation of this member so far
-    (fresh games on fixed decks, never replay)."""
+    (fresh games on fixed decks, never replay); 'curve': `floor_curve`, a score per learner
+    update set from outside the run (e.g. 0.9 x an alpha-0 pilot's greedy SP at each update,
+    `launch/guard_curve.py`), so a member that is still learning is held to what an alpha-0
+    member reached by the same update, not to the level it reaches only at the end."""
     floor_value: float | None = None
     """'restore' with floor 'fixed': the floor, a finite score (required there)."""
+    floor_curve: tuple[tuple[float, float], ...] = ()
+    """'restore' with floor 'curve' (required there, at least one point): (update, score)
+    points, updates >= 0 and strictly increasing, scores finite. The floor at update u is the
+    linear interpolation of the points, held at the first / last score before / after them."""
     check_every: int = 50
     """'restore': learner updates between two greedy evaluations of the member, >= 1. Our
     choice (not tuned): the cost per update is one evaluation / check_every."""
@@ -144,6 +151,8 @@ class TrajediGuardConfig:
             check(self.floor != "fixed" or (self.floor_value is not None
                                             and math.isfinite(self.floor_value)), "floor_value",
                   f"floor 'fixed' needs a finite floor_value (a score), got {self.floor_value}")
+            if self.floor == "curve":
+                check_curve(self.floor_curve)
         check(self.check_every >= 1, "check_every", f"must be >= 1, got {self.check_every}")
         check(self.eval_games >= 1, "eval_games", f"must be >= 1, got {self.eval_games}")
         check(0 <= self.eval_seed <= 2**32 - 1, "eval_seed",
@@ -166,6 +175,21 @@ class TrajediGuardConfig:
               f"must be finite and > 0, got {self.lambda_max}")
         check(self.scale is None or (math.isfinite(self.scale) and self.scale > 0.0), "scale",
               f"must be finite and > 0, or null, got {self.scale}")
+
+
+def check_curve(curve: Any) -> None:
+    """ConfigError naming `floor_curve` unless it is a valid floor curve (see the field)."""
+    pts = list(curve) if isinstance(curve, (list, tuple)) else None
+    check(bool(pts), "floor_curve",
+          f"floor 'curve' needs at least one [update, score] point, got {curve!r}")
+    assert pts is not None
+    for i, pt in enumerate(pts):
+        ok = isinstance(pt, (list, tuple)) and len(pt) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in pt)
+        check(ok, "floor_curve", f"point {i} must be a pair [update, score] of finite numbers, got {pt!r}")
+        check(pt[0] >= 0, "floor_curve", f"point {i}: the update must be >= 0, got {pt[0]}")
+        check(i == 0 or pt[0] > pts[i - 1][0], "floor_curve",
+              f"point {i}: updates must be strictly increasing, got {pts[i - 1][0]} then {pt[0]}")
 
 
 SCALE_FLOOR = 1e-8
@@ -287,8 +311,8 @@ class RestoreGuard:
     current weights and acts on the decision (keeps or restores its networks and optimiser);
     the rule itself holds no weights. No torch, no Ray.
 
-    Per check, with E the evaluation and F the floor (fixed, or (1 - tolerance) x the best E so
-    far, taken before this E):
+    Per check, with E the evaluation and F the floor (fixed; or (1 - tolerance) x the best E so
+    far, taken before this E; or the floor curve at this update):
 
         E >= F:  below <- 0, keep these weights as the last good (at update u);
                  if not armed: armed <- True, the ramp starts at u
@@ -341,10 +365,16 @@ class RestoreGuard:
             return full
         return full * min(1.0, max(int(update) - self.ramp_from, 0) / ramp)
 
-    def floor(self) -> float:
-        """The floor the next evaluation is held to (NaN: none yet, the first 'best_eval' check)."""
+    def floor(self, update: int | None = None) -> float:
+        """The floor an evaluation after update `update` is held to (NaN: none yet, the first
+        'best_eval' check). Floor 'curve' needs the update; the others ignore it."""
         if self.cfg.floor == "fixed":
             return float(self.cfg.floor_value)  # type: ignore[arg-type]  # checked in the config
+        if self.cfg.floor == "curve":
+            if update is None:
+                raise ValueError("RestoreGuard.floor: floor 'curve' needs the update")
+            pts = np.asarray(self.cfg.floor_curve, dtype=np.float64)   # [P, 2] (update, score)
+            return float(np.interp(float(update), pts[:, 0], pts[:, 1]))  # held at the ends
         return self.best - self.cfg.tolerance * abs(self.best)
 
     def due(self, num_updates: int) -> bool:
@@ -368,7 +398,7 @@ class RestoreGuard:
         if not math.isfinite(x):
             raise ValueError(f"RestoreGuard.check: the evaluation must be finite, got {x}")
         u = int(num_updates)
-        floor = self.floor()
+        floor = self.floor(u)
         met = not x < floor  # a NaN floor (nothing evaluated yet) is met
         self.checks += 1
         self.last_check = u

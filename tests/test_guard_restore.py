@@ -145,6 +145,56 @@ def test_alpha_regrowth_matches_the_hand_worked_table():
     assert c.weight == 4.0 * 0.25 ** 2
 
 
+# floor 'curve' through (100, 2), (300, 6): 2 up to update 100, then +0.02 per update up to 6 at
+# update 300, then 6; patience 1, alpha 1, alpha_cut 0.5, no ramp. The same E of 4.5 meets the
+# floor early and misses it late: a still-learning member is held to the curve, not the end.
+#
+# check update  floor               E    met  restore  restores  weight
+#  1     50     2 (held)            1.0  no   - (not armed)      0
+#  2    100     2                   4.5  yes  -        0         1
+#  3    200     2 + 0.02 x 100 = 4  4.5  yes  -        0         1
+#  4    250     5                   4.5  no   yes      1         0.5
+#  5    300     6                   6.0  yes  -        1         0.5
+#  6    400     6 (held)            5.9  no   yes      2         0.25
+CURVE = TrajediGuardConfig(mode="restore", floor="curve", floor_curve=((100.0, 2.0), (300.0, 6.0)),
+                           check_every=50, patience=1, alpha_cut=0.5, ramp_updates=0)
+CURVE_ROWS = [  # (update, E, floor, keep, restore, restores, weight)
+    (50, 1.0, 2.0, False, False, 0, 0.0), (100, 4.5, 2.0, True, False, 0, 1.0),
+    (200, 4.5, 4.0, True, False, 0, 1.0), (250, 4.5, 5.0, False, True, 1, 0.5),
+    (300, 6.0, 6.0, True, False, 1, 0.5), (400, 5.9, 6.0, False, True, 2, 0.25),
+]
+
+
+def test_curve_floor_rule_matches_the_hand_worked_table():
+    g = RestoreGuard(CURVE, alpha=1.0)
+    for update, e, floor, keep, restore, restores, weight in CURVE_ROWS:
+        d = g.check(e, update)
+        assert d.floor == pytest.approx(floor, rel=1e-12), update
+        assert (d.keep, d.restore, d.restores, d.weight) == (keep, restore, restores, weight), update
+    with pytest.raises(ValueError, match="needs the update"):
+        g.floor()
+
+
+@pytest.mark.parametrize("curve, message", [
+    ("[]", "floor 'curve' needs at least one [update, score] point"),
+    ("[[0, 1.0], [0, 2.0]]", "point 1: updates must be strictly increasing, got 0.0 then 0.0"),
+    ("[[-5, 1.0]]", "point 0: the update must be >= 0, got -5.0"),
+    ("[[0, .nan]]", "must be a finite number"),
+    ("[[0, 1, 2]]", "expected 2 items, got 3"),
+])
+def test_bad_floor_curve_is_one_line_naming_the_key(curve, message):
+    with pytest.raises(ConfigError) as err:
+        load_config(PoolConfig, "configs/zsc/trajedi.yaml", [
+            "learner.trajedi.guard.mode=restore", "learner.trajedi.guard.floor=curve",
+            f"learner.trajedi.guard.floor_curve={curve}"])
+    msg = str(err.value)
+    assert msg.startswith("learner.trajedi.guard.floor_curve") and message in msg and "\n" not in msg, msg
+    cfg = load_config(PoolConfig, "configs/zsc/trajedi.yaml", [
+        "learner.trajedi.guard.mode=restore", "learner.trajedi.guard.floor=curve",
+        "learner.trajedi.guard.floor_curve=[[0, 1.5], [1000, 6.5]]"])
+    assert cfg.learner.trajedi.guard.floor_curve == ((0.0, 1.5), (1000.0, 6.5))
+
+
 def test_without_regrowth_the_weight_is_alpha_times_cut_to_the_restores():
     g = RestoreGuard(dataclasses.replace(FIXED, patience=1, alpha_cut=0.3), alpha=5.0)
     for k, (update, e) in enumerate([(10, 6.0), (20, 1.0), (30, 6.0), (40, 1.0), (50, 6.0), (60, 1.0)]):
