@@ -137,9 +137,12 @@ def target_line(g: list[dict[str, Any]], sp_key: str, jsd_key: str, base_sp: flo
     jsd_ok = base_jsd is not None and jsd is not None and jsd >= 2 * base_jsd
     alpha = g[0]["alpha"] if g else float("nan")
     ratio = None if not (jsd and base_jsd) else jsd / base_jsd
+    # how many of its SEs the group's mean JSD lies above (or below) the target 2 x baseline
+    z = None if jsd is None or base_jsd is None or not se else (jsd - 2 * base_jsd) / se
     return (f"alpha {alpha:g}: lowest member SP {_f(min(sps) if sps else None)} -> "
             f"{'met' if sp_ok else 'NOT met'}; mean JSD {_f(jsd, 3)} +- {_f(se, 3)} = "
-            f"{_f(ratio)}x the baseline -> {'met' if jsd_ok else 'NOT met'}")
+            f"{_f(ratio)}x the baseline -> {'met' if jsd_ok else 'NOT met'} "
+            f"({_f(z, 1)} SE from 2x)")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,6 +33,6 @@ def test_target_line_applies_both_targets_by_hand():
     # floor 0.9 x 7.0 = 6.3 <= 6.4; mean JSD 0.05 = 2.5 x 0.02, SE std([0.04, 0.06]) / sqrt 2 = 0.01
     line = guard_table.target_line(g, "sp", "jsd", base_sp=7.0, base_jsd=0.02)
     assert "lowest member SP 6.40 -> met" in line
-    assert "mean JSD 0.050 +- 0.010 = 2.50x the baseline -> met" in line
+    assert "mean JSD 0.050 +- 0.010 = 2.50x the baseline -> met (1.0 SE from 2x)" in line
     line = guard_table.target_line(g, "sp", "jsd", base_sp=7.2, base_jsd=0.03)  # floor 6.48 > 6.4
     assert "6.40 -> NOT met" in line and "1.67x the baseline -> NOT met" in line
