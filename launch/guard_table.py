@@ -46,7 +46,8 @@ def run_row(run: Path) -> dict[str, Any]:
     """The figures of one finished run (see the module docstring)."""
     ckpt = open_checkpoint(_checkpoint(run))
     n = int(ckpt.config["population"]["n_members"])
-    row: dict[str, Any] = {"run": str(run), "alpha": float(ckpt.config["learner"]["trajedi"]["alpha"]),
+    row: dict[str, Any] = {"run": str(run), "seed": ckpt.config.get("seed"),
+                           "alpha": float(ckpt.config["learner"]["trajedi"]["alpha"]),
                            "mode": ckpt.config["learner"]["trajedi"]["guard"]["mode"],
                            "elapsed_s": float(ckpt.meta.get("elapsed_s", float("nan"))),
                            "sp": [], "restores": [], "lost": [], "weight": [], "updates": [],
@@ -145,6 +146,20 @@ def target_line(g: list[dict[str, Any]], sp_key: str, jsd_key: str, base_sp: flo
             f"({_f(z, 1)} SE from 2x)")
 
 
+def paired_line(g: list[dict[str, Any]], base: list[dict[str, Any]], jsd_key: str) -> str | None:
+    """The group's JSD minus the baseline run's of the same seed (a seed fixes both pools'
+    initial networks), over the seeds both have: mean +- SE over seeds, and how many are above.
+    None when no seed is shared."""
+    by_seed = {r["seed"]: r[jsd_key] for r in base if r["seed"] is not None and r[jsd_key] is not None}
+    diffs = [r[jsd_key] - by_seed[r["seed"]] for r in g
+             if r["seed"] in by_seed and r[jsd_key] is not None]
+    if not diffs:
+        return None
+    mean, se = mean_se(diffs)
+    return (f"paired by seed: JSD minus the same seed's alpha-0 JSD {_f(mean, 3)} +- {_f(se, 3)} "
+            f"over {len(diffs)} seeds, above 0 in {sum(d > 0 for d in diffs)}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", type=Path, nargs="+", required=True,
@@ -166,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
               f"+- {_f(base_se, 3)}")
         for g in groups:
             print(target_line(g, sp_key, jsd_key, base_sp, base_jsd))
+            paired = paired_line(g, base, jsd_key)
+            if paired:
+                print(f"  {paired}")
     for g in groups:
         restores = [sum(x for x in r["restores"] if x is not None) for r in g]
         lost = [sum(x for x in r["lost"] if x is not None) for r in g]

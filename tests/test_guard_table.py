@@ -36,3 +36,12 @@ def test_target_line_applies_both_targets_by_hand():
     assert "mean JSD 0.050 +- 0.010 = 2.50x the baseline -> met (1.0 SE from 2x)" in line
     line = guard_table.target_line(g, "sp", "jsd", base_sp=7.2, base_jsd=0.03)  # floor 6.48 > 6.4
     assert "6.40 -> NOT met" in line and "1.67x the baseline -> NOT met" in line
+
+
+def test_paired_line_pairs_runs_by_seed():
+    base = [{"seed": 0, "jsd": 0.02}, {"seed": 1, "jsd": 0.25}, {"seed": 2, "jsd": 0.01}]
+    g = [{"seed": 0, "jsd": 0.08}, {"seed": 1, "jsd": 0.13}, {"seed": 9, "jsd": 0.5}]
+    # seeds 0 and 1 pair: +0.06 and -0.12, mean -0.03, SE std(ddof 1) / sqrt 2 = 0.09; seed 9 has no pair
+    assert guard_table.paired_line(g, base, "jsd") == (
+        "paired by seed: JSD minus the same seed's alpha-0 JSD -0.030 +- 0.090 over 2 seeds, above 0 in 1")
+    assert guard_table.paired_line([{"seed": 5, "jsd": 0.1}], base, "jsd") is None
