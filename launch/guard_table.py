@@ -4,7 +4,8 @@
         --runs runs/zsc_restore/a1/trajedi_s{0,1,2} --runs runs/zsc_restore/a5/trajedi_s{0,1,2}
 
 Per run (each a run directory with a final checkpoint): every member's final greedy SP (the
-run's own final evaluation, TensorBoard `eval/sp/member<i>`), the population JSD at the end
+run's own final evaluation, TensorBoard `eval/sp/member<i>`; and where launch/cpu_study.py
+evaluated the members, `eval_members/` beside the run, that figure too), the population JSD at the end
 (`trajedi/jsd_mean`), and from the final checkpoint's learner states the repairing guard's
 restores and updates lost per member, its weight at the end, the member updates, and the share
 of the run's wall time spent in guard evaluations (`learner/guard_eval_s`). Then, per `--runs`
@@ -22,6 +23,7 @@ Prints markdown; reads only, trains nothing.
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import sys
 from pathlib import Path
@@ -62,10 +64,24 @@ def run_row(run: Path) -> dict[str, Any]:
         row["weight"].append(final_scalar(run, f"trajedi/alpha_eff/member{i}"))
         row["eval_s"].append(final_scalar(run, f"learner/guard_eval_s/member{i}"))
     row["jsd"] = final_scalar(run, "trajedi/jsd_mean")
+    row["study_sp"] = study_member_sp(run)
     exact = run_figures(run)  # None off the signalling game
     row["exact_jsd"] = None if exact is None else exact.jsd
     row["exact_sp"] = None if exact is None else exact.greedy_sp
     return row
+
+
+def study_member_sp(run: Path) -> list[float] | None:
+    """Each member's greedy SP from launch/cpu_study.py's members evaluation of the run
+    (``<run>/../eval_members/<run name>/results.json``: `--games` per pairing, 500 in the
+    studies, on the evaluation decks), None when there is none."""
+    path = run.parent / "eval_members" / run.name / "results.json"
+    if not path.exists():
+        return None
+    methods = json.loads(path.read_text())["methods"]
+    agents = next(iter(methods.values()))["agents"]
+    return [float(a["sp"]["mean"]) for a in sorted(agents, key=lambda a: a["policy_id"])
+            if a["role"] == "member"]
 
 
 RESTORE_LINE = re.compile(r"guard: restored the last good snapshot at update \d+( \(final check\))? "
@@ -110,14 +126,17 @@ def _ints(xs: list[int | None]) -> str:
 
 
 def print_rows(rows: list[dict[str, Any]]) -> None:
-    print("| run | alpha | guard | members' greedy SP | JSD | exact greedy SP | exact JSD | restores "
-          "| updates lost | member updates | alpha_eff at end | guard eval share of wall time |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| run | alpha | guard | members' greedy SP | cpu_study's members SP | JSD | exact greedy SP "
+          "| exact JSD | restores | updates lost | member updates | alpha_eff at end "
+          "| guard eval share of wall time |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         evals = [e for e in r["eval_s"] if e is not None]
         share = (sum(evals) / r["elapsed_s"]) if evals and r["elapsed_s"] > 0 else None
         print(f"| {Path(r['run']).parent.name}/{Path(r['run']).name} | {r['alpha']:g} | {r['mode']} "
-              f"| {' / '.join(_f(s) for s in r['sp'])} | {_f(r['jsd'], 3)} "
+              f"| {' / '.join(_f(s) for s in r['sp'])} "
+              f"| {'-' if r['study_sp'] is None else ' / '.join(_f(s) for s in r['study_sp'])} "
+              f"| {_f(r['jsd'], 3)} "
               f"| {'-' if r['exact_sp'] is None else ' / '.join(_f(s) for s in r['exact_sp'])} "
               f"| {_f(r['exact_jsd'], 3)} | {_ints(r['restores'])} "
               f"| {_ints(r['lost'])} | {_ints(r['updates'])} "
@@ -170,9 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     base = [run_row(r) for r in args.baseline]
     groups = [[run_row(r) for r in group] for group in args.runs]
     print_rows(base + [r for g in groups for r in g])
-    exact = all(r["exact_sp"] is not None for r in base + [r for g in groups for r in g])
+    every = base + [r for g in groups for r in g]
+    exact = all(r["exact_sp"] is not None for r in every)
+    study = all(r["study_sp"] is not None for r in every)
     kinds = [("evaluated SP, logged JSD", "sp", "jsd")] + (
-        [("exact SP and JSD", "exact_sp", "exact_jsd")] if exact else [])
+        [("cpu_study's members SP (its --games per member), logged JSD", "study_sp", "jsd")]
+        if study else []) + ([("exact SP and JSD", "exact_sp", "exact_jsd")] if exact else [])
     for label, sp_key, jsd_key in kinds:
         base_sp = _mean([s for r in base for s in r[sp_key] if s is not None])
         base_jsd, base_se = mean_se([r[jsd_key] for r in base if r[jsd_key] is not None])

@@ -45,3 +45,15 @@ def test_paired_line_pairs_runs_by_seed():
     assert guard_table.paired_line(g, base, "jsd") == (
         "paired by seed: JSD minus the same seed's alpha-0 JSD -0.030 +- 0.090 over 2 seeds, above 0 in 1")
     assert guard_table.paired_line([{"seed": 5, "jsd": 0.1}], base, "jsd") is None
+
+
+def test_study_member_sp_reads_cpu_studys_members_evaluation(tmp_path):
+    import json
+    run = tmp_path / "trajedi_s0"
+    assert guard_table.study_member_sp(run) is None
+    out = tmp_path / "eval_members" / "trajedi_s0"
+    out.mkdir(parents=True)
+    agents = [{"policy_id": 1, "role": "member", "sp": {"mean": 2.5}},
+              {"policy_id": 0, "role": "member", "sp": {"mean": 2.4}}]
+    (out / "results.json").write_text(json.dumps({"methods": {"trajedi_s0": {"agents": agents}}}))
+    assert guard_table.study_member_sp(run) == [2.4, 2.5]  # in policy order
