@@ -113,8 +113,10 @@ class TrajediGuardConfig:
     """'restore' with floor 'fixed': the floor, a finite score (required there)."""
     floor_curve: tuple[tuple[float, float], ...] = ()
     """'restore' with floor 'curve' (required there, at least one point): (update, score)
-    points, updates >= 0 and strictly increasing, scores finite. The floor at update u is the
-    linear interpolation of the points, held at the first / last score before / after them."""
+    points, updates >= 0 and strictly increasing, scores finite. The floor of a check is the
+    linear interpolation of the points at the member's kept updates (the update count minus
+    the updates lost to restores: a restored member is as old as the snapshot it got back,
+    plus what it learned since), held at the first / last score before / after them."""
     check_every: int = 50
     """'restore': learner updates between two greedy evaluations of the member, >= 1. Our
     choice (not tuned): the cost per update is one evaluation / check_every."""
@@ -312,7 +314,7 @@ class RestoreGuard:
     the rule itself holds no weights. No torch, no Ray.
 
     Per check, with E the evaluation and F the floor (fixed; or (1 - tolerance) x the best E so
-    far, taken before this E; or the floor curve at this update):
+    far, taken before this E; or the floor curve at u - updates lost, the member's kept updates):
 
         E >= F:  below <- 0, keep these weights as the last good (at update u);
                  if not armed: armed <- True, the ramp starts at u
@@ -366,8 +368,9 @@ class RestoreGuard:
         return full * min(1.0, max(int(update) - self.ramp_from, 0) / ramp)
 
     def floor(self, update: int | None = None) -> float:
-        """The floor an evaluation after update `update` is held to (NaN: none yet, the first
-        'best_eval' check). Floor 'curve' needs the update; the others ignore it."""
+        """The floor an evaluation is held to (NaN: none yet, the first 'best_eval' check).
+        Floor 'curve' needs `update`, the member's kept updates (`check` passes the update
+        count minus the updates lost to restores); the others ignore it."""
         if self.cfg.floor == "fixed":
             return float(self.cfg.floor_value)  # type: ignore[arg-type]  # checked in the config
         if self.cfg.floor == "curve":
@@ -398,7 +401,11 @@ class RestoreGuard:
         if not math.isfinite(x):
             raise ValueError(f"RestoreGuard.check: the evaluation must be finite, got {x}")
         u = int(num_updates)
-        floor = self.floor(u)
+        # floor 'curve' is read at the member's kept updates (its learning age), not the update
+        # count: a restore takes the networks back to an older snapshot, and judging that
+        # snapshot against the curve's later, higher floor would restore it again every
+        # `patience` checks, for good (a ratchet the first version of this mode fell into)
+        floor = self.floor(u - self.updates_lost)
         met = not x < floor  # a NaN floor (nothing evaluated yet) is met
         self.checks += 1
         self.last_check = u

@@ -146,33 +146,50 @@ def test_alpha_regrowth_matches_the_hand_worked_table():
 
 
 # floor 'curve' through (100, 2), (300, 6): 2 up to update 100, then +0.02 per update up to 6 at
-# update 300, then 6; patience 1, alpha 1, alpha_cut 0.5, no ramp. The same E of 4.5 meets the
-# floor early and misses it late: a still-learning member is held to the curve, not the end.
+# update 300, then 6; patience 1, alpha 1, alpha_cut 0.5, no ramp. The floor is read at the
+# member's kept updates k = update - updates lost (a restored member is as old as its snapshot).
 #
-# check update  floor               E    met  restore  restores  weight
-#  1     50     2 (held)            1.0  no   - (not armed)      0
-#  2    100     2                   4.5  yes  -        0         1
-#  3    200     2 + 0.02 x 100 = 4  4.5  yes  -        0         1
-#  4    250     5                   4.5  no   yes      1         0.5
-#  5    300     6                   6.0  yes  -        1         0.5
-#  6    400     6 (held)            5.9  no   yes      2         0.25
+# check update  lost  k    floor               E    met  restore (lost)  restores  weight
+#  1     50     0     50   2 (held)            1.0  no   - (not armed)   0         0
+#  2    100     0     100  2                   4.5  yes  -               0         1
+#  3    200     0     200  2 + 0.02 x 100 = 4  4.5  yes  -               0         1
+#  4    250     0     250  5                   4.5  no   yes (50)        1         0.5
+#  5    300     50    250  5 (6 at update 300) 5.5  yes  -               1         0.5
+#  6    400     50    350  6 (held)            5.9  no   yes (100)       2         0.25
 CURVE = TrajediGuardConfig(mode="restore", floor="curve", floor_curve=((100.0, 2.0), (300.0, 6.0)),
                            check_every=50, patience=1, alpha_cut=0.5, ramp_updates=0)
-CURVE_ROWS = [  # (update, E, floor, keep, restore, restores, weight)
-    (50, 1.0, 2.0, False, False, 0, 0.0), (100, 4.5, 2.0, True, False, 0, 1.0),
-    (200, 4.5, 4.0, True, False, 0, 1.0), (250, 4.5, 5.0, False, True, 1, 0.5),
-    (300, 6.0, 6.0, True, False, 1, 0.5), (400, 5.9, 6.0, False, True, 2, 0.25),
+CURVE_ROWS = [  # (update, E, floor, keep, restore, restores, weight, updates_lost)
+    (50, 1.0, 2.0, False, False, 0, 0.0, 0), (100, 4.5, 2.0, True, False, 0, 1.0, 0),
+    (200, 4.5, 4.0, True, False, 0, 1.0, 0), (250, 4.5, 5.0, False, True, 1, 0.5, 50),
+    (300, 5.5, 5.0, True, False, 1, 0.5, 50), (400, 5.9, 6.0, False, True, 2, 0.25, 150),
 ]
 
 
 def test_curve_floor_rule_matches_the_hand_worked_table():
     g = RestoreGuard(CURVE, alpha=1.0)
-    for update, e, floor, keep, restore, restores, weight in CURVE_ROWS:
+    for update, e, floor, keep, restore, restores, weight, lost in CURVE_ROWS:
         d = g.check(e, update)
         assert d.floor == pytest.approx(floor, rel=1e-12), update
-        assert (d.keep, d.restore, d.restores, d.weight) == (keep, restore, restores, weight), update
+        assert (d.keep, d.restore, d.restores, d.weight, d.updates_lost) == (
+            keep, restore, restores, weight, lost), update
     with pytest.raises(ValueError, match="needs the update"):
         g.floor()
+
+
+def test_curve_floor_lets_a_restored_member_relearn():
+    # the floor rises 0.01 per update; the member broke once at update 500 (back to its
+    # snapshot of update 450) and then relearns exactly at the curve's pace: judged at its
+    # kept updates it meets every later check. Judged at the update count it would be 0.5
+    # below the floor at every check and restored every time (the ratchet).
+    cfg = dataclasses.replace(CURVE, floor_curve=((0.0, 0.0), (1000.0, 10.0)), patience=1)
+    g = RestoreGuard(cfg, alpha=1.0)
+    for u in range(50, 501, 50):
+        g.check(0.01 * u if u < 500 else 0.0, u)
+    assert g.restores == 1 and g.updates_lost == 50
+    for u in range(550, 1001, 50):
+        d = g.check(0.01 * (u - 50), u)
+        assert d.keep and d.floor == pytest.approx(0.01 * (u - 50)), u
+    assert g.restores == 1
 
 
 @pytest.mark.parametrize("curve, message", [
