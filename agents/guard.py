@@ -140,6 +140,15 @@ class TrajediGuardConfig:
     version of this mode). A cut of 0.01 without regrowth leaves an alpha too small to move Q
     values (RESULTS.md, "The repairing guard"); regrowth probes back towards the largest weight
     the member holds its floor under."""
+    replay_on_restore: Literal["keep", "forget"] = "keep"
+    """'restore': what a restore does to the member's replay. 'keep' (the first version of this
+    mode): nothing, the episodes played since the snapshot stay drawable. 'forget': those
+    episodes (the member played only later snapshot versions in them, SP and XP buffers) get
+    priority 0 and are never drawn again, until new episodes overwrite their slots. Why
+    'forget' exists: on small Hanabi a restored member relapsed within 100 updates 18 times at
+    a TrajeDi weight down to ~1e-7, so its relapse came from what the restore kept, and the
+    replay is the one state it keeps (RESULTS.md, "Small Hanabi: the collapse setting"). On the
+    signalling game 'keep' held (a restored member relapsed only while its weight stayed high)."""
     ramp_updates: int = 200
     """'restore': updates over which the weight rises linearly from 0 to alpha x scale
     after the member (re)arms (its first check that meets the floor, and each restore), an

@@ -68,6 +68,7 @@ class PolicyBuffers:
         self.xp_batch = plan.xp
         self.episodes_by_worker: dict[int, int] = {}
         self.xp_partners: dict[int, int] = {}
+        self.forgotten = 0  # episodes ever forgotten (`forget_after`); 0: every held one is drawable
 
     def buffer(self, kind: EpisodeKind) -> PrioritizedEpisodeReplay:
         buf = self.sp if kind == "sp" else self.xp
@@ -110,8 +111,9 @@ class PolicyBuffers:
         """(SP batch, XP batch or None where the policy has no XP buffer); None while a buffer
         holds fewer episodes than its batch, and then nothing is drawn (`core.Replay.sample`).
         A fixed member (batch 0, never updated) gets None too."""
-        if (self.sp_batch < 1 or len(self.sp) < self.sp_batch
-                or (self.xp is not None and len(self.xp) < self.xp_batch)):
+        size = (lambda b: b.num_drawable()) if self.forgotten else len  # noqa: E731
+        if (self.sp_batch < 1 or size(self.sp) < self.sp_batch
+                or (self.xp is not None and size(self.xp) < self.xp_batch)):
             return None
         sp = self.sp.sample(self.sp_batch)
         xp = self.xp.sample(self.xp_batch) if self.xp is not None else None
@@ -124,6 +126,18 @@ class PolicyBuffers:
         self.sp.update_priorities(sp[0], sp_prio, sp[1])
         if xp is not None and self.xp is not None and xp_prio is not None:
             self.xp.update_priorities(xp[0], xp_prio, xp[1])
+
+    def forget_after(self, version: int) -> int:
+        """Priority 0 (never drawn again until overwritten) for the held SP and XP episodes in
+        which this policy played only snapshots newer than `version`: the repairing guard's
+        `replay_on_restore: forget`, called when the policy is restored to the snapshot of that
+        version (docs/design.md §11). Returns how many drawable episodes were forgotten."""
+        n = 0
+        for buf in (self.sp, self.xp):
+            if buf is not None:
+                n += buf.forget(buf.played_after(self.policy_id, int(version)))
+        self.forgotten += n
+        return n
 
     def counts(self) -> dict[str, int]:
         out = {"sp_added": self.sp.num_added, "sp_size": len(self.sp)}

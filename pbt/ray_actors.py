@@ -73,6 +73,9 @@ class ReplayActor:
     def update_priorities(self, sp: SampleKey, sp_prio, xp: SampleKey | None, xp_prio) -> None:
         self.buffers.update_priorities(sp, sp_prio, xp, xp_prio)
 
+    def forget_after(self, version: int) -> int:
+        return self.buffers.forget_after(version)
+
     def counts(self) -> dict[str, int]:
         return self.buffers.counts()
 
@@ -106,6 +109,10 @@ class _ReplayProxy:
         # not waited for: the next sample may still see the old priorities, which costs less
         # than a round trip per update
         self.handle.update_priorities.remote(sp, sp_prio, xp, xp_prio)
+
+    def forget_after(self, version: int) -> int:
+        # waited for (restores are rare): the next sample must not draw the forgotten episodes
+        return int(ray.get(self.handle.forget_after.remote(version)))
 
 
 class _StoreProxy:

@@ -110,6 +110,7 @@ class PolicyTrainer:
         self.members: dict[int, Snapshot] = {}  # the latest snapshot fetched of each member
         self.guard_eval = guard_eval
         self.guard_eval_s = 0.0  # wall seconds spent in guard evaluations (this process)
+        self.guard_forgotten = 0  # replay episodes forgotten at restores (this process)
 
     @classmethod
     def of(cls, cfg: PoolConfig, learner: Learner, replay: Replay, store: Store) -> PolicyTrainer:
@@ -208,4 +209,13 @@ class PolicyTrainer:
             events.append(restore_message(learner.num_updates, final, estimate,
                                           g["guard_reference"], lost, int(g["guard_restores"]),
                                           g["guard_alpha"], learner.restorer.cfg.ramp_updates))
+            if learner.restorer.cfg.replay_on_restore == "forget":
+                # the good snapshot was published as the version of its update (+ offset);
+                # the member's episodes of later versions were played by the weights undone
+                good = learner.restorer.good_update + self.version_offset
+                n = self.replay.forget_after(good)
+                self.guard_forgotten += n
+                events.append(f"guard: forgot {n} replay episodes played after version {good}")
+        if self.guard_eval is not None:
+            extras["guard_forgotten"] = float(self.guard_forgotten)
         return restored

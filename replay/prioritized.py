@@ -469,6 +469,35 @@ class PrioritizedEpisodeReplay:
         self.num_added += E
         return slots
 
+    # ------------------------------------------------------------------ forgetting
+
+    def played_after(self, policy_id: int, version: int) -> np.ndarray:
+        """[k] int64 slots of the held episodes in which `policy_id` played a seat with a
+        snapshot version > `version` (`Episode.policy_versions`: the oldest version of the
+        seat's policy in the game, so every move of that seat came from a later snapshot)."""
+        out = [slot for slot, ep in enumerate(self._held())
+               if any(int(pid) == policy_id and int(v) > version
+                      for pid, v in zip(ep.policy_ids, ep.policy_versions, strict=True))]
+        return np.array(out, dtype=np.int64)
+
+    def forget(self, slots: np.ndarray) -> int:
+        """Priority 0 for the held episodes in `slots`: they are never drawn again, until a new
+        episode overwrites the slot (the ring's order is unchanged). Returns how many were
+        drawable before. The repairing guard's `replay_on_restore: forget` (docs/design.md §11)."""
+        idx = np.asarray(slots, dtype=np.int64)
+        if idx.size == 0:
+            return 0
+        if idx.min() < 0 or idx.max() >= self._size:
+            raise IndexError(f"forget: slots must be in [0, {self._size}), got {idx.min()}..{idx.max()}")
+        before = int(np.count_nonzero(self._tree.get(idx)))
+        self._tree.set(idx, np.zeros(idx.size))
+        return before
+
+    def num_drawable(self) -> int:
+        """Held episodes with a priority > 0: `len` unless some were forgotten and not yet
+        overwritten."""
+        return int(np.count_nonzero(self.priorities()))
+
     # ------------------------------------------------------------------ sample
 
     def sample_indices(self, batch_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -486,6 +515,9 @@ class PrioritizedEpisodeReplay:
                              "wait for more episodes (replay warm-up)")
         B, n = int(batch_size), self._size
         total = self._tree.total
+        if not total > 0:
+            raise ValueError("sample: every stored episode has priority 0 (forgotten); wait for "
+                             "new episodes")
         u = self._rng.random(B)  # [B] in [0, 1)
         if self.cfg.stratified:
             u = (np.arange(B) + u) / B

@@ -13,6 +13,7 @@ import math
 import shutil
 import tempfile
 
+import numpy as np
 import pytest
 import torch
 from test_learner import N_MEMBERS, NET, A, D, H, batch, episodes, member_snapshots, params
@@ -562,6 +563,48 @@ def test_forced_break_triggers_a_restore_in_a_serial_run(tmp_path):
     assert state["restore_guard"]["restores"] == lrn.restorer.restores
 
 
+def test_restore_forgets_the_episodes_of_the_undone_versions(tmp_path):
+    """`replay_on_restore: forget`: member 0 meets the floor at its first check, then every
+    check is below it; at the restore the SP and XP episodes in which it played only
+    snapshots newer than the kept one get priority 0 (the log says how many), the others
+    keep theirs, and TensorBoard counts them."""
+    cfg = signal_cfg("budget.total_env_steps=1500", "learner.trajedi.guard.replay_on_restore=forget",
+                     "flow.publish_every=1", "learner.trajedi.guard.check_every=5")
+    lines: list[str] = []
+    runner = SerialRunner(cfg, tmp_path / "run", log=lines.append)
+    trainer, lrn = runner.trainers[0], runner.learners[0]
+    seen: list[int] = []
+    forgotten_at_restore: list[tuple[int, np.ndarray, list]] = []
+
+    def scripted(weights):
+        seen.append(lrn.num_updates)
+        return 9.0 if len(seen) == 1 else 0.0
+
+    real_forget = trainer.replay.forget_after
+
+    def forget_after(version):
+        n = real_forget(version)
+        buf = trainer.replay.sp  # type: ignore[attr-defined]
+        forgotten_at_restore.append((version, buf.priorities().copy(),
+                                     [buf[k].policy_versions for k in range(len(buf))]))
+        return n
+
+    trainer.guard_eval = scripted
+    trainer.replay.forget_after = forget_after  # type: ignore[method-assign]
+    runner.run()
+    assert lrn.restorer is not None and lrn.restorer.restores >= 1
+    version, prio, versions = forgotten_at_restore[0]
+    assert version == seen[0]  # the kept snapshot's version (no offset in a fresh run)
+    newer = np.array([min(v) > version for v in versions])  # SP: both seats are member 0
+    assert newer.any() and (~newer).any()
+    assert (prio[newer] == 0).all() and (prio[~newer] > 0).all()
+    msgs = [m for m in lines if "guard: forgot" in m]
+    assert msgs and msgs[0].startswith("member0: guard: forgot ") and f"after version {version}" in msgs[0]
+    tb = runner.metrics.scalars(runner.coord)
+    assert tb["learner/guard_forgotten/member0"] == trainer.guard_forgotten >= int(newer.sum())
+    assert "learner/guard_forgotten/member1" in tb
+
+
 def test_final_check_restores_a_broken_member_before_the_final_evaluation(tmp_path):
     """Member 0 meets the floor at its first check; after it every evaluation is below the
     floor, but patience is too long for a restore during the run. The run's end makes the
@@ -647,7 +690,8 @@ def test_final_check_restores_in_the_ray_runtime(tmp_path):
     if ray.is_initialized():
         pytest.skip("Ray already runs in this process")
     cfg = signal_cfg("runtime=ray", "budget.total_env_steps=400", "eval.games=2",
-                     "learner.trajedi.guard.floor_value=100", "learner.trajedi.guard.patience=1000")
+                     "learner.trajedi.guard.floor_value=100", "learner.trajedi.guard.patience=1000",
+                     "learner.trajedi.guard.replay_on_restore=forget")
 
     class Arming(RayRunner):
         def finish_learners(self):
@@ -674,6 +718,10 @@ def test_final_check_restores_in_the_ray_runtime(tmp_path):
     u = int(state["num_updates"])
     assert u > 0 and state["restore_guard"]["restores"] == 1 and state["restore_guard"]["below"] == 0
     assert all(not v.any() for v in state["net"].values())
+    # the restore to the snapshot of update 0 forgot, through the replay actor, every episode
+    # member 0 played with a later snapshot
+    forgot = [m for m in lines if "guard: forgot" in m]
+    assert forgot and forgot[0].startswith("member0: guard: forgot ") and "after version 0" in forgot[0]
     store = ckpt.load_state("store")
     assert int(store["0"]["version"]) == u + 1
     assert all(not v.any() for v in store["0"]["weights"].values())

@@ -485,6 +485,11 @@ class Replay(Protocol):
         generations [B]) (`sample_key`)."""
         ...
 
+    def forget_after(self, version: int) -> int:
+        """Never draw again the held episodes in which this policy played only snapshots newer
+        than `version` (the repairing guard's restore to that version); how many."""
+        ...
+
 
 class Learner(Protocol):
     """Owns one policy's networks and optimiser (`agents.learner.R2D2Learner`)."""
