@@ -304,6 +304,7 @@ def test_manifest_entry_pointing_at_another_runs_file_is_refused(run, tmp_path, 
 # ray.get calls without a timeout, each with the reason it needs none.
 RAY_GET_EXEMPT = {
     "_ReplayProxy.sample": "inside a learner actor: the driver's timeout on its call covers it",
+    "_ReplayProxy.forget_after": "inside a learner actor: the driver's timeout on its call covers it",
     "_StoreProxy.put": "inside a learner actor: the driver's timeout on its call covers it",
     "_StoreProxy.newer_than": "inside a learner actor: the driver's timeout on its call covers it",
     "RolloutActor.run": "inside an actor: the driver's timeout on the call covers it",
