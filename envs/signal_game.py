@@ -242,8 +242,12 @@ class SignalGameVecEnv:
         """Start a new game in every slot; reward/done/score are zero."""
         if self._closed:
             raise RuntimeError("SignalGameVecEnv.reset: the env is closed")
+        return self._start(None)
+
+    def _start(self, cards: np.ndarray | None) -> StepOutput:
+        """New games in every slot (`_new_games`), and their first observations."""
         N = self.num_games
-        self._new_games(self._arange)
+        self._new_games(self._arange, cards=cards)
         return self._output(np.zeros(N, np.float32), np.zeros(N, bool), np.zeros(N, np.int32),
                             self._perms[self._perm_id].astype(np.int8))
 
@@ -262,10 +266,7 @@ class SignalGameVecEnv:
                              f"[0, {self.num_cards}), got values in [{c.min()}, {c.max()}]")
         if self._closed:
             raise RuntimeError("SignalGameVecEnv.reset_with_cards: the env is closed")
-        N = self.num_games
-        self._new_games(self._arange, cards=c.astype(np.int64))
-        return self._output(np.zeros(N, np.float32), np.zeros(N, bool), np.zeros(N, np.int32),
-                            self._perms[self._perm_id].astype(np.int8))
+        return self._start(c.astype(np.int64))
 
     def step(self, actions: np.ndarray) -> StepOutput:
         """Apply one move in every game.

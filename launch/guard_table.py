@@ -32,9 +32,11 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from pbt.base import layout  # noqa: E402
 from pbt.checkpoint import latest_checkpoint, open_checkpoint  # noqa: E402
-from pbt.ladder import final_scalar, mean_se  # noqa: E402
+from pbt.ladder import mean_se  # noqa: E402
 from pbt.signal_exact import run_figures  # noqa: E402
+from pbt.tb_logger import read_scalars  # noqa: E402
 
 
 def _checkpoint(run: Path) -> Path:
@@ -48,6 +50,12 @@ def run_row(run: Path) -> dict[str, Any]:
     """The figures of one finished run (see the module docstring)."""
     ckpt = open_checkpoint(_checkpoint(run))
     n = int(ckpt.config["population"]["n_members"])
+    tb = layout.RunLayout(run).tb
+    series = read_scalars(tb) if tb.is_dir() else {}  # the events file, read once
+
+    def final_scalar(tag: str) -> float | None:  # its last value, None if never logged
+        return float(series[tag][-1][1]) if series.get(tag) else None
+
     row: dict[str, Any] = {"run": str(run), "seed": ckpt.config.get("seed"),
                            "alpha": float(ckpt.config["learner"]["trajedi"]["alpha"]),
                            "mode": ckpt.config["learner"]["trajedi"]["guard"]["mode"],
@@ -55,15 +63,16 @@ def run_row(run: Path) -> dict[str, Any]:
                            "sp": [], "restores": [], "lost": [], "weight": [], "updates": [],
                            "eval_s": []}
     for i in range(n):
-        row["sp"].append(final_scalar(run, f"eval/sp/member{i}"))
+        row["sp"].append(final_scalar(f"eval/sp/member{i}"))
         state = ckpt.load_state(f"learner_{i}")
         row["updates"].append(int(state["num_updates"]))
         g = state.get("restore_guard")
         row["restores"].append(int(g["restores"]) if g else None)
         row["lost"].append(int(g["updates_lost"]) if g else None)
-        row["weight"].append(final_scalar(run, f"trajedi/alpha_eff/member{i}"))
-        row["eval_s"].append(final_scalar(run, f"learner/guard_eval_s/member{i}"))
-    row["jsd"] = final_scalar(run, "trajedi/jsd_mean")
+        row["weight"].append(final_scalar(f"trajedi/alpha_eff/member{i}"))
+        row["eval_s"].append(final_scalar(f"learner/guard_eval_s/member{i}"))
+    row["jsd"] = final_scalar("trajedi/jsd_mean")
+    row["events"] = restore_events(run, float(ckpt.config["learner"]["trajedi"]["guard"]["alpha_cut"]))
     row["study_sp"] = study_member_sp(run)
     exact = run_figures(run)  # None off the signalling game
     row["exact_jsd"] = None if exact is None else exact.jsd
@@ -88,16 +97,14 @@ RESTORE_LINE = re.compile(r"guard: restored the last good snapshot at update \d+
                           r"\(greedy SP (?P<sp>-?[0-9.]+) < floor .*?alpha now (?P<alpha>[0-9.e+-]+),")
 
 
-def restore_events(run: Path) -> list[dict[str, float]]:
+def restore_events(run: Path, alpha_cut: float) -> list[dict[str, float]]:
     """The restores `run` logged: per restore the greedy SP at it, the member's full weight
     before it (alpha after / alpha_cut) and whether it came at the final check. [] when the run
     has no `<run>.log` beside it."""
     log = run.parent / f"{run.name}.log"
     if not log.exists():
         return []
-    ckpt = open_checkpoint(_checkpoint(run))
-    return parse_restores(log.read_text(errors="replace"),
-                          float(ckpt.config["learner"]["trajedi"]["guard"]["alpha_cut"]))
+    return parse_restores(log.read_text(errors="replace"), alpha_cut)
 
 
 def parse_restores(text: str, alpha_cut: float) -> list[dict[str, float]]:
@@ -211,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         lost = [sum(x for x in r["lost"] if x is not None) for r in g]
         alpha = g[0]["alpha"] if g else float("nan")
         print(f"alpha {alpha:g}: restores per run {restores}, updates lost per run {lost}")
-        events = [e for r in g for e in restore_events(Path(r["run"]))]
+        events = [e for r in g for e in r["events"]]
         if events:
             print(f"  logged restores {len(events)} ({int(sum(e['final'] for e in events))} at the "
                   f"final check); weight at a restore: median {_quartiles([e['weight'] for e in events])}; "

@@ -68,7 +68,6 @@ class PolicyBuffers:
         self.xp_batch = plan.xp
         self.episodes_by_worker: dict[int, int] = {}
         self.xp_partners: dict[int, int] = {}
-        self.forgotten = 0  # episodes ever forgotten (`forget_after`); 0: every held one is drawable
 
     def buffer(self, kind: EpisodeKind) -> PrioritizedEpisodeReplay:
         buf = self.sp if kind == "sp" else self.xp
@@ -109,11 +108,11 @@ class PolicyBuffers:
 
     def sample(self) -> tuple[Batch, Batch | None] | None:
         """(SP batch, XP batch or None where the policy has no XP buffer); None while a buffer
-        holds fewer episodes than its batch, and then nothing is drawn (`core.Replay.sample`).
-        A fixed member (batch 0, never updated) gets None too."""
-        size = (lambda b: b.num_drawable()) if self.forgotten else len  # noqa: E731
-        if (self.sp_batch < 1 or size(self.sp) < self.sp_batch
-                or (self.xp is not None and size(self.xp) < self.xp_batch)):
+        holds fewer episodes than its batch, or only forgotten ones (`forget_after`), and then
+        nothing is drawn (`core.Replay.sample`). A fixed member (batch 0, never updated) gets
+        None too. (A batch is drawn with replacement, so a few drawable episodes fill one.)"""
+        if (self.sp_batch < 1 or len(self.sp) < self.sp_batch or not self.sp.drawable
+                or (self.xp is not None and (len(self.xp) < self.xp_batch or not self.xp.drawable))):
             return None
         sp = self.sp.sample(self.sp_batch)
         xp = self.xp.sample(self.xp_batch) if self.xp is not None else None
@@ -132,12 +131,8 @@ class PolicyBuffers:
         which this policy played only snapshots newer than `version`: the repairing guard's
         `replay_on_restore: forget`, called when the policy is restored to the snapshot of that
         version (docs/design.md §11). Returns how many drawable episodes were forgotten."""
-        n = 0
-        for buf in (self.sp, self.xp):
-            if buf is not None:
-                n += buf.forget(buf.played_after(self.policy_id, int(version)))
-        self.forgotten += n
-        return n
+        return sum(buf.forget(buf.played_after(self.policy_id, int(version)))
+                   for buf in (self.sp, self.xp) if buf is not None)
 
     def counts(self) -> dict[str, int]:
         out = {"sp_added": self.sp.num_added, "sp_size": len(self.sp)}

@@ -415,11 +415,10 @@ def pool_point(run: Path, alpha: float, seed: int, games: int, eval_seed: int = 
     (`pbt.evaluation.play_pairs`), their softmax policies, and the logged JSD."""
     import torch
 
-    from agents.r2d2 import RecurrentQNet
     from envs.factory import make_vec_env
     from pbt.checkpoint import open_checkpoint
     from pbt.evaluation import play_pairs
-    from pbt.report import EvaluateError, load_run
+    from pbt.report import EvaluateError, agent_nets, load_run
 
     try:
         ckpt, env_cfg, members = load_run(run, "members")
@@ -444,14 +443,10 @@ def pool_point(run: Path, alpha: float, seed: int, games: int, eval_seed: int = 
     width = max(x.shape[1] for x in seqs)
     seqs = [np.pad(x, ((0, 0), (0, width - x.shape[1])), constant_values=-1) for x in seqs]
     probe = make_vec_env(env_cfg, 1, seed=0)
-    dims = (probe.obs_dim, probe.num_actions, probe.hand_size)
     m_rows = int(getattr(probe, "num_rows", 0))
     probe.close()
     firsts, joints, cells = [], [], []
-    for i in range(n):
-        net = RecurrentQNet(*dims, net_cfgs[i])
-        net.load_state_dict(weights[i])
-        net.eval()
+    for i, net in enumerate(agent_nets(env_cfg, members)):
         ps = softmax_first_moves(net, env_cfg, temperature, moves=2)
         firsts.append(ps[0])
         if game == "matrix":

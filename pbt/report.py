@@ -184,6 +184,19 @@ def load_run(path: str | Path, agents: str) -> tuple[Path, EnvConfig, list[Agent
     return ckpt, env, out
 
 
+def agent_nets(env_cfg: EnvConfig, agents: Sequence[Agent]) -> list[RecurrentQNet]:
+    """Each of `agents`' networks (from `load_run`), weights loaded, in eval mode on the CPU."""
+    probe = make_vec_env(env_cfg, 1, seed=0)
+    dims = (probe.obs_dim, probe.num_actions, probe.hand_size)
+    probe.close()
+    nets = []
+    for a in agents:
+        net = RecurrentQNet(*dims, a.net_cfg)
+        net.load_state_dict(a.weights)
+        nets.append(net.eval())
+    return nets
+
+
 def weights_digest(state: Mapping[str, Any]) -> str:
     """sha256 of a state_dict: every tensor's name, dtype, shape and bytes, in sorted name order."""
     h = hashlib.sha256()

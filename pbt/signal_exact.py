@@ -15,8 +15,7 @@ From these, with no sampling noise:
   TensorBoard `trajedi/jsd_mean` estimates from one replay batch (its last logged value is
   one noisy draw, and can be negative);
 - each member's greedy self-play score (the sum over the trajectories every one of whose
-  moves is greedy, of chance x return), what the final evaluation estimates from 500 games;
-- each member's softmax self-play score.
+  moves is greedy, of chance x return), what the final evaluation estimates from its games.
 
 Used by `launch/guard_table.py` (issue 22's targets on configs/zsc). No Ray; torch only
 inside the functions that run networks.
@@ -45,8 +44,6 @@ class ExactFigures:
     """Population JSD_gamma (eq. 5) of the members' softmax policies, their own SP games."""
     greedy_sp: list[float]
     """[n] each member's greedy self-play score."""
-    softmax_sp: list[float]
-    """[n] each member's self-play score when both seats sample its softmax policy."""
 
 
 def enum_game(env_cfg: Any) -> eq7.EnumGame:
@@ -133,9 +130,8 @@ def figures(nets: Sequence[Any], env_cfg: Any, temperature: float, gamma: float)
     logs = [member_logs(net, env_cfg, game, temperature) for net in nets]
     lp = np.stack([x[0] for x in logs])                                # [n, K, T]
     greedy_sp = [float((game.env_prob * g.all(axis=1)) @ game.ret) for _, g in logs]
-    softmax_sp = [float((game.env_prob * np.exp(x.sum(axis=1))) @ game.ret) for x, _ in logs]
     jsd = eq7.jsd_gamma_logs(lp, game.mask, game.env_prob, gamma) if len(nets) >= 2 else float("nan")
-    return ExactFigures(jsd=jsd, greedy_sp=greedy_sp, softmax_sp=softmax_sp)
+    return ExactFigures(jsd=jsd, greedy_sp=greedy_sp)
 
 
 def run_figures(run: Path) -> ExactFigures | None:
@@ -143,10 +139,8 @@ def run_figures(run: Path) -> ExactFigures | None:
     temperature and TrajeDi gamma; None when the run is not on the signalling game."""
     import torch
 
-    from agents.r2d2 import RecurrentQNet
-    from envs.factory import make_vec_env
     from pbt.checkpoint import open_checkpoint
-    from pbt.report import EvaluateError, load_run
+    from pbt.report import EvaluateError, agent_nets, load_run
 
     try:
         ckpt, env_cfg, members = load_run(run, "members")
@@ -155,15 +149,6 @@ def run_figures(run: Path) -> ExactFigures | None:
     config = open_checkpoint(ckpt).config
     if config.get("game") != "signal":
         return None
-    probe = make_vec_env(env_cfg, 1, seed=0)
-    dims = (probe.obs_dim, probe.num_actions, probe.hand_size)
-    probe.close()
-    nets = []
-    for a in members:
-        net = RecurrentQNet(*dims, a.net_cfg)
-        net.load_state_dict(a.weights)
-        net.eval()
-        nets.append(net)
     with torch.no_grad():
-        return figures(nets, env_cfg, float(config["learner"]["temperature"]),
+        return figures(agent_nets(env_cfg, members), env_cfg, float(config["learner"]["temperature"]),
                        float(config["learner"]["trajedi"]["gamma"]))

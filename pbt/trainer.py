@@ -216,6 +216,6 @@ class PolicyTrainer:
                 n = self.replay.forget_after(good)
                 self.guard_forgotten += n
                 events.append(f"guard: forgot {n} replay episodes played after version {good}")
-        if self.guard_eval is not None:
+        if learner.restorer.cfg.replay_on_restore == "forget":
             extras["guard_forgotten"] = float(self.guard_forgotten)
         return restored

@@ -493,10 +493,11 @@ class PrioritizedEpisodeReplay:
         self._tree.set(idx, np.zeros(idx.size))
         return before
 
-    def num_drawable(self) -> int:
-        """Held episodes with a priority > 0: `len` unless some were forgotten and not yet
-        overwritten."""
-        return int(np.count_nonzero(self.priorities()))
+    @property
+    def drawable(self) -> bool:
+        """Some held episode has a priority > 0 (False when empty, or when every held one was
+        forgotten and none overwritten yet). O(1): the sum tree's total."""
+        return self._tree.total > 0
 
     # ------------------------------------------------------------------ sample
 

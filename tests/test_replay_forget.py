@@ -41,7 +41,7 @@ def test_played_after_and_forget_match_a_plain_loop():
     assert buf.forget(slots) == len(ref) and buf.forget(slots) == 0  # twice: none left to forget
     pr = buf.priorities()
     assert (pr[ref] == 0).all() and (np.delete(pr, ref) > 0).all()
-    assert buf.num_drawable() == len(eps) - len(ref)
+    assert np.count_nonzero(pr) == len(eps) - len(ref) and buf.drawable
     drawn = np.concatenate([buf.sample_indices(60)[0] for _ in range(60)])
     assert not set(drawn.tolist()) & set(ref)  # zero-width leaves are never drawn
     # a new episode in a forgotten slot is drawable again (the ring keeps its order)
@@ -49,10 +49,11 @@ def test_played_after_and_forget_match_a_plain_loop():
     for ep in eps[:4]:
         buf2.add(ep)
     buf2.forget(np.arange(4))
+    assert not buf2.drawable
     with pytest.raises(ValueError, match="priority 0"):
         buf2.sample_indices(1)
     buf2.add(eps[4])  # overwrites slot 0
-    assert buf2.num_drawable() == 1 and set(buf2.sample_indices(4)[0].tolist()) == {0}
+    assert buf2.drawable and set(buf2.sample_indices(4)[0].tolist()) == {0}
     with pytest.raises(IndexError):
         buf2.forget(np.array([7]))
 
@@ -66,8 +67,10 @@ def test_policy_buffers_forget_after_and_sample_short():
     assert pb.sample() is not None
     newer = sum(any(p == 0 and v > 4 for p, v in zip(e.policy_ids, e.policy_versions, strict=True))
                 for e in sp + xp)
-    assert pb.forget_after(4) == newer == pb.forgotten
-    assert pb.sp.num_drawable() + pb.xp.num_drawable() == 24 - newer  # type: ignore[union-attr]
-    # once fewer than a batch are drawable, sample reports the buffer short (None)
+    assert pb.forget_after(4) == newer
+    drawable = np.count_nonzero(pb.sp.priorities()) + np.count_nonzero(pb.xp.priorities())  # type: ignore[union-attr]
+    assert drawable == 24 - newer
+    assert pb.sample() is not None  # a few drawable episodes still fill a batch (with replacement)
+    # once every held episode is forgotten, sample reports the buffer short (None), no error
     pb.forget_after(-1)
     assert pb.sample() is None

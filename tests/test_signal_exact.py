@@ -97,18 +97,32 @@ def test_greedy_sp_is_greedy_play_of_every_deal():
     assert math.isclose(fig.greedy_sp[0], float(total.mean()), abs_tol=1e-9)
 
 
-def test_jsd_zero_for_equal_members_and_matches_tables():
-    net = _net(5)
-    assert abs(sx.figures([net, net], CFG, TEMP, gamma=0.5).jsd) < 1e-9
-    # jsd_gamma_logs is eq7.jsd_gamma on table policies: two different codes of the game
+def _jsd_loop(lp: np.ndarray, env_prob: np.ndarray, gamma: float) -> float:
+    """eq. 5 by plain loops over members, trajectories and steps (all of length T here):
+    log delta_j,t = sum_t' gamma^|t - t'| log p_j,t', against the members' mean delta."""
+    n, K, T = lp.shape
+    total = 0.0
+    for i in range(n):
+        for k in range(K):
+            term = 0.0
+            for t in range(T):
+                ld = [sum((gamma ** abs(t - u) if t != u else 1.0) * lp[j, k, u] for u in range(T))
+                      for j in range(n)]
+                term += ld[i] - math.log(sum(math.exp(x) for x in ld) / n)
+            total += env_prob[k] * math.exp(lp[i, k].sum()) * term / T
+    return total / n
+
+
+def test_jsd_matches_a_plain_loop_and_its_limits():
+    nets = [_net(5), _net(6)]
     game = sx.enum_game(CFG)
-    cands = {c.name: c.probs for c in eq7.signal_candidates(game)}
-    a, b = cands["code123"], cands["code213"]
-    mix = 0.7 * a + 0.3 * b  # a stochastic member, so the kernel's cross-step terms count
-    lp = eq7.log_step_probs(game, [mix, b])
-    assert math.isclose(eq7.jsd_gamma_logs(lp, game.mask, game.env_prob, 0.5),
-                        eq7.jsd_gamma(game, [mix, b], 0.5), rel_tol=1e-12)
+    lp = np.stack([sx.member_logs(net, CFG, game, TEMP)[0] for net in nets])
+    fig = sx.figures(nets, CFG, TEMP, gamma=0.5)
+    assert fig.jsd > 0.01  # two random networks differ
+    assert math.isclose(fig.jsd, _jsd_loop(lp, game.env_prob, 0.5), rel_tol=1e-9)
+    assert abs(sx.figures([nets[0], nets[0]], CFG, TEMP, gamma=0.5).jsd) < 1e-9
     # two deterministic codes that differ on every card: disjoint trajectories, JSD = log 2
+    cands = {c.name: c.probs for c in eq7.signal_candidates(game)}
     assert math.isclose(eq7.jsd_gamma(game, [cands["code123"], cands["code231"]], 0.0),
                         math.log(2), rel_tol=1e-9)
 
