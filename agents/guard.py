@@ -117,6 +117,17 @@ class TrajediGuardConfig:
     linear interpolation of the points at the member's kept updates (the update count minus
     the updates lost to restores: a restored member is as old as the snapshot it got back,
     plus what it learned since), held at the first / last score before / after them."""
+    break_margin: float | None = None
+    """'restore': null (the default, the first version of this mode): one level, a check below
+    the floor counts towards a restore. A number m in [0, 1): two levels. The floor becomes a
+    gate: a check below it pauses the TrajeDi weight (0 until a check meets the floor again,
+    then the ramp starts over) and keeps no snapshot, but only a check below the break level
+    floor - m x |floor| counts towards `patience` and a restore. A check between the two is a
+    dip, logged as `learner/guard_dips`. The run's final check still restores any armed member
+    below the floor itself. Why: at one level a member still learning dips just under the
+    floor and is restored for it (small Hanabi: 11 of 12 restores), and a restored member
+    relearning just under a floor curve is restored again at every check (the standstill,
+    RESULTS.md); at two levels both pause instead, and only a broken member is restored."""
     check_every: int = 50
     """'restore': learner updates between two greedy evaluations of the member, >= 1. Our
     choice (not tuned): the cost per update is one evaluation / check_every."""
@@ -164,6 +175,9 @@ class TrajediGuardConfig:
                   f"floor 'fixed' needs a finite floor_value (a score), got {self.floor_value}")
             if self.floor == "curve":
                 check_curve(self.floor_curve)
+        check(self.break_margin is None or (math.isfinite(self.break_margin)
+                                            and 0.0 <= self.break_margin < 1.0), "break_margin",
+              f"must be in [0, 1), or null, got {self.break_margin}")
         check(self.check_every >= 1, "check_every", f"must be >= 1, got {self.check_every}")
         check(self.eval_games >= 1, "eval_games", f"must be >= 1, got {self.eval_games}")
         check(0 <= self.eval_seed <= 2**32 - 1, "eval_seed",
@@ -314,6 +328,9 @@ class RestoreDecision:
     """Updates undone by all restores so far (this one included), each counted once."""
     lost: int
     """Updates undone by this check's restore (0 without one)."""
+    dip: bool = False
+    """Two levels (`break_margin` set): the evaluation fell below the floor but not below the
+    break level, so the weight is paused and nothing is restored."""
 
 
 class RestoreGuard:
@@ -328,13 +345,19 @@ class RestoreGuard:
         E >= F:  below <- 0, keep these weights as the last good (at update u);
                  if not armed: armed <- True, the ramp starts at u
                  else: scale <- min(1, scale x alpha_regrow)
+                 if paused: paused <- False, the ramp starts again at u
         E <  F:  below <- below + 1; if armed and (below >= patience or this is the final
                  check): restore the last good, restores += 1, scale <- scale x alpha_cut,
-                 below <- 0, the ramp starts again at u,
+                 below <- 0, paused <- False, the ramp starts again at u,
                  updates lost += u - max(u_good, u_last_restore)   (each update counted once)
 
+    With two levels (`break_margin` m set) the case E < F splits at the break level
+    B = F - m |F|: every such check while armed pauses the weight (paused <- True), and
+    B <= E < F is a dip (dips += 1, below <- 0, no restore) unless it is the final check; E < B
+    is the case above.
+
     The TrajeDi weight of update v (`weight_at`) is 0 until the member first meets the floor
-    (there is nothing to restore before that); then, with u0 the update the ramp started at
+    (there is nothing to restore before that) and while it is paused; then, with u0 the update the ramp started at
     and R = `ramp_updates`, alpha x scale x min(1, (v - u0) / R) (R = 0: no ramp). The scale
     starts at 1; with `alpha_regrow` 1 it is alpha_cut^restores.
 
@@ -361,6 +384,8 @@ class RestoreGuard:
         self.best = math.nan
         self.last_eval = math.nan
         self.last_floor = math.nan
+        self.paused = False  # two levels: the last check fell below the floor, the weight is 0
+        self.dips = 0  # two levels: checks below the floor but above the break level
 
     @property
     def weight(self) -> float:
@@ -371,7 +396,7 @@ class RestoreGuard:
     def weight_at(self, update: int) -> float:
         """The TrajeDi weight of update `update` (the one that brings the update count to
         `update`): `weight` x min(1, (update - ramp start) / ramp_updates)."""
-        full, ramp = self.weight, self.cfg.ramp_updates
+        full, ramp = (0.0 if self.paused else self.weight), self.cfg.ramp_updates
         if ramp == 0 or full == 0.0:
             return full
         return full * min(1.0, max(int(update) - self.ramp_from, 0) / ramp)
@@ -396,11 +421,12 @@ class RestoreGuard:
     def final_due(self, num_updates: int) -> bool:
         """The final check, when the run ends after update `num_updates`, has work to do: the
         weights were not checked at this update, or they were, fell below the floor while armed
-        and were not restored (patience). A check at this update that met the floor, restored,
-        or found nothing to restore (not armed) has already seen these very weights."""
+        and were not restored (patience, or a dip of two levels). A check at this update that
+        met the floor, restored, or found nothing to restore (not armed) has already seen these
+        very weights."""
         if self.last_check != int(num_updates):
             return True
-        return self.armed and self.below > 0
+        return self.armed and (self.below > 0 or self.paused)
 
     def check(self, estimate: float, num_updates: int, final: bool = False) -> RestoreDecision:
         """Fold in the greedy evaluation `estimate` of the weights after update `num_updates`.
@@ -420,15 +446,22 @@ class RestoreGuard:
         self.last_check = u
         self.last_eval, self.last_floor = x, floor
         self.best = x if math.isnan(self.best) else max(self.best, x)
-        restore, lost = False, 0
+        restore, lost, dip = False, 0, False
+        margin = self.cfg.break_margin
         if met:
-            if not self.armed:
+            if not self.armed or self.paused:
                 self.ramp_from = u
-            else:  # (alpha_regrow 1 leaves the scale as it is: it is <= 1)
+            if self.armed:  # (alpha_regrow 1 leaves the scale as it is: it is <= 1)
                 self.scale = min(1.0, self.scale * self.cfg.alpha_regrow)
-            self.below, self.armed, self.good_update = 0, True, u
+            self.below, self.armed, self.good_update, self.paused = 0, True, u, False
+        elif margin is not None and self.armed and not final and not x < floor - margin * abs(floor):
+            # two levels, a dip: below the gate but above the break level; nothing is undone
+            dip, self.paused, self.below = True, True, 0
+            self.dips += 1
         else:
             self.below += 1
+            if margin is not None and self.armed:
+                self.paused = True
             if self.armed and (self.below >= self.cfg.patience or final):
                 # updates done since the kept snapshot or, after an earlier restore to it, since
                 # that restore (the ones before were undone and counted then)
@@ -438,10 +471,10 @@ class RestoreGuard:
                 self.restores += 1
                 self.scale *= self.cfg.alpha_cut
                 self.updates_lost += lost
-                self.below = 0
+                self.below, self.paused = 0, False
         return RestoreDecision(keep=met, restore=restore, floor=floor, estimate=x,
                                weight=self.weight_at(u + 1), restores=self.restores,
-                               updates_lost=self.updates_lost, lost=lost)
+                               updates_lost=self.updates_lost, lost=lost, dip=dip)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything `check` and `weight_at` depend on, as plain Python numbers."""
@@ -449,7 +482,8 @@ class RestoreGuard:
                 "restores": self.restores, "scale": self.scale, "updates_lost": self.updates_lost,
                 "good_update": self.good_update, "last_restore": self.last_restore,
                 "ramp_from": self.ramp_from, "last_check": self.last_check, "best": self.best,
-                "last_eval": self.last_eval, "last_floor": self.last_floor}
+                "last_eval": self.last_eval, "last_floor": self.last_floor,
+                "paused": self.paused, "dips": self.dips}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `state_dict()`'s output. A state saved before the ramp and the final check
@@ -465,3 +499,5 @@ class RestoreGuard:
         self.last_check = int(state.get("last_check", -1))
         self.best, self.last_eval = float(state["best"]), float(state["last_eval"])
         self.last_floor = float(state["last_floor"])
+        # a state saved before two levels existed: never paused, no dips
+        self.paused, self.dips = bool(state.get("paused", False)), int(state.get("dips", 0))

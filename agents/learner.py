@@ -303,14 +303,15 @@ class R2D2Learner:
         the full weight the ramp rises to, trajedi/guard_estimate = the last evaluation,
         trajedi/guard_reference = its floor, learner/guard_checked_at = the update it was made
         after (so the estimate pairs with its update, `launch/guard_curve.py`),
-        learner/guard_restores, learner/guard_updates_lost)."""
+        learner/guard_restores, learner/guard_updates_lost, learner/guard_dips: checks in the
+        band of two levels, `break_margin`)."""
         r = self.restorer
         assert r is not None
         # num_updates is counted after the loss, so the update in progress is num_updates + 1
         return {"alpha_eff": r.weight_at(self.num_updates + 1), "guard_alpha": r.weight,
                 "guard_estimate": r.last_eval, "guard_checked_at": float(r.last_check),
                 "guard_reference": r.last_floor, "guard_restores": float(r.restores),
-                "guard_updates_lost": float(r.updates_lost)}
+                "guard_updates_lost": float(r.updates_lost), "guard_dips": float(r.dips)}
 
     # ---------------------------------------------------------------- internals
 

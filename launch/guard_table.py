@@ -7,7 +7,7 @@ Per run (each a run directory with a final checkpoint): every member's final gre
 run's own final evaluation, TensorBoard `eval/sp/member<i>`; and where launch/cpu_study.py
 evaluated the members, `eval_members/` beside the run, that figure too), the population JSD at the end
 (`trajedi/jsd_mean`), and from the final checkpoint's learner states the repairing guard's
-restores and updates lost per member, its weight at the end, the member updates, and the share
+restores, dips (two levels) and updates lost per member, its weight at the end, the member updates, and the share
 of the run's wall time spent in guard evaluations (`learner/guard_eval_s`). Then, per `--runs`
 group, the targets: every member's SP >= 0.9 x the baseline runs' mean member SP, and the
 mean JSD >= 2 x the baseline's, and the restores the group's runs logged (the runner's
@@ -60,7 +60,7 @@ def run_row(run: Path) -> dict[str, Any]:
                            "alpha": float(ckpt.config["learner"]["trajedi"]["alpha"]),
                            "mode": ckpt.config["learner"]["trajedi"]["guard"]["mode"],
                            "elapsed_s": float(ckpt.meta.get("elapsed_s", float("nan"))),
-                           "sp": [], "restores": [], "lost": [], "weight": [], "updates": [],
+                           "sp": [], "restores": [], "dips": [], "lost": [], "weight": [], "updates": [],
                            "eval_s": []}
     for i in range(n):
         row["sp"].append(final_scalar(f"eval/sp/member{i}"))
@@ -69,6 +69,7 @@ def run_row(run: Path) -> dict[str, Any]:
         g = state.get("restore_guard")
         row["restores"].append(int(g["restores"]) if g else None)
         row["lost"].append(int(g["updates_lost"]) if g else None)
+        row["dips"].append(int(g.get("dips", 0)) if g else None)
         row["weight"].append(final_scalar(f"trajedi/alpha_eff/member{i}"))
         row["eval_s"].append(final_scalar(f"learner/guard_eval_s/member{i}"))
     row["jsd"] = final_scalar("trajedi/jsd_mean")
@@ -134,9 +135,9 @@ def _ints(xs: list[int | None]) -> str:
 
 def print_rows(rows: list[dict[str, Any]]) -> None:
     print("| run | alpha | guard | members' greedy SP | cpu_study's members SP | JSD | exact greedy SP "
-          "| exact JSD | restores | updates lost | member updates | alpha_eff at end "
+          "| exact JSD | restores | dips | updates lost | member updates | alpha_eff at end "
           "| guard eval share of wall time |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         evals = [e for e in r["eval_s"] if e is not None]
         share = (sum(evals) / r["elapsed_s"]) if evals and r["elapsed_s"] > 0 else None
@@ -145,7 +146,7 @@ def print_rows(rows: list[dict[str, Any]]) -> None:
               f"| {'-' if r['study_sp'] is None else ' / '.join(_f(s) for s in r['study_sp'])} "
               f"| {_f(r['jsd'], 3)} "
               f"| {'-' if r['exact_sp'] is None else ' / '.join(_f(s) for s in r['exact_sp'])} "
-              f"| {_f(r['exact_jsd'], 3)} | {_ints(r['restores'])} "
+              f"| {_f(r['exact_jsd'], 3)} | {_ints(r['restores'])} | {_ints(r['dips'])} "
               f"| {_ints(r['lost'])} | {_ints(r['updates'])} "
               f"| {' / '.join(_f(w, 4) for w in r['weight'])} | {_f(share, 3)} |")
 

@@ -213,6 +213,71 @@ def test_bad_floor_curve_is_one_line_naming_the_key(curve, message):
     assert cfg.learner.trajedi.guard.floor_curve == ((0.0, 1.5), (1000.0, 6.5))
 
 
+# two levels: floor 'fixed' at 4, break_margin 0.5 (break level 4 - 0.5 x 4 = 2), patience 2,
+# alpha 2, alpha_cut 0.5, alpha_regrow 2, ramp 10, a check every 10 updates. A check below the
+# floor pauses the weight (0 until a check meets the floor; then the ramp starts over); only a
+# check below 2 counts towards a restore; a dip (2 <= E < 4) resets the count.
+#
+# check update  E    what                        below  paused  dips  restores  good  weight of
+#                                                                                      update u+5, u+10
+#  1     10     3.0  below, unarmed               1      no      0     0         -     0, 0
+#  2     20     5.0  arms, ramp from 20           0      no      0     0         20    1, 2
+#  3     30     3.0  dip                          0      yes     1     0         20    0, 0
+#  4     40     4.5  met: unpaused, ramp from 40  0      no      1     0         40    1, 2
+#  5     50     1.0  break 1: paused              1      yes     1     0         40    0, 0
+#  6     60     3.5  dip: the count resets        0      yes     2     0         40    0, 0
+#  7     70     1.0  break 1                      1      yes     2     0         40    0, 0
+#  8     80     0.5  break 2: restore (40 lost),  0      no      2     1         40    0.5, 1
+#                    scale 0.5, ramp from 80
+#  9     90     3.9  dip                          0      yes     3     1         40    0, 0
+# 10    100     4.0  met: scale 1, ramp from 100  0      no      3     1         100   1, 2
+TWO = dataclasses.replace(FIXED, floor_value=4.0, break_margin=0.5, alpha_cut=0.5, alpha_regrow=2.0,
+                          ramp_updates=10)
+TWO_ROWS = [  # (update, E, keep, dip, restore, below, paused, dips, restores, good, w(u+5), w(u+10))
+    (10, 3.0, False, False, False, 1, False, 0, 0, -1, 0.0, 0.0),
+    (20, 5.0, True, False, False, 0, False, 0, 0, 20, 1.0, 2.0),
+    (30, 3.0, False, True, False, 0, True, 1, 0, 20, 0.0, 0.0),
+    (40, 4.5, True, False, False, 0, False, 1, 0, 40, 1.0, 2.0),
+    (50, 1.0, False, False, False, 1, True, 1, 0, 40, 0.0, 0.0),
+    (60, 3.5, False, True, False, 0, True, 2, 0, 40, 0.0, 0.0),
+    (70, 1.0, False, False, False, 1, True, 2, 0, 40, 0.0, 0.0),
+    (80, 0.5, False, False, True, 0, False, 2, 1, 40, 0.5, 1.0),
+    (90, 3.9, False, True, False, 0, True, 3, 1, 40, 0.0, 0.0),
+    (100, 4.0, True, False, False, 0, False, 3, 1, 100, 1.0, 2.0),
+]
+
+
+def test_two_levels_match_the_hand_worked_table():
+    g = RestoreGuard(TWO, alpha=2.0)
+    for update, e, keep, dip, restore, below, paused, dips, restores, good, w5, w10 in TWO_ROWS:
+        d = g.check(e, update)
+        assert (d.keep, d.dip, d.restore) == (keep, dip, restore), update
+        assert (g.below, g.paused, g.dips, g.restores, g.good_update) == (
+            below, paused, dips, restores, good), update
+        assert (g.weight_at(update + 5), g.weight_at(update + 10)) == pytest.approx((w5, w10), rel=1e-12), update
+    assert g.updates_lost == 40
+    # a run that ends on a dip restores at its final check (the floor, not the break level,
+    # is what the final members are held to); a resumed state continues exactly
+    a, b = RestoreGuard(TWO, alpha=2.0), RestoreGuard(TWO, alpha=2.0)
+    for row in TWO_ROWS[:3]:
+        a.check(row[1], row[0])
+    b.load_state_dict(a.state_dict())
+    assert a.final_due(30) and b.final_due(30)
+    for g in (a, b):
+        d = g.check(3.0, 30, final=True)
+        assert d.restore and not d.dip and (g.restores, g.paused, g.updates_lost) == (1, False, 10)
+    assert a.state_dict() == b.state_dict()
+    # null (one level, the first version): the same evaluations restore at update 60, where
+    # the second check in a row below the floor is the dip 3.5, and again at 80
+    one = RestoreGuard(dataclasses.replace(TWO, break_margin=None), alpha=2.0)
+    restored = [row[0] for row in TWO_ROWS if one.check(row[1], row[0]).restore]
+    assert restored == [60, 80] and one.dips == 0 and not one.paused
+    # a state saved before two levels existed resumes unpaused with no dips
+    c = RestoreGuard(TWO, alpha=2.0)
+    c.load_state_dict({k: v for k, v in g.state_dict().items() if k not in ("paused", "dips")})
+    assert (c.paused, c.dips) == (False, 0)
+
+
 def test_without_regrowth_the_weight_is_alpha_times_cut_to_the_restores():
     g = RestoreGuard(dataclasses.replace(FIXED, patience=1, alpha_cut=0.3), alpha=5.0)
     for k, (update, e) in enumerate([(10, 6.0), (20, 1.0), (30, 6.0), (40, 1.0), (50, 6.0), (60, 1.0)]):
@@ -246,6 +311,9 @@ def test_rule_state_round_trip_continues_exactly():
     ({"alpha_regrow": 0.5}, "alpha_regrow: must be finite and >= 1, got 0.5"),
     ({"alpha_regrow": float("inf")}, "alpha_regrow: must be finite and >= 1, got inf"),
     ({"eval_seed": -1}, "eval_seed: must be in [0, 2^32 - 1], got -1"),
+    ({"break_margin": 1.0}, "break_margin: must be in [0, 1), or null, got 1.0"),
+    ({"break_margin": -0.1}, "break_margin: must be in [0, 1), or null, got -0.1"),
+    ({"break_margin": float("nan")}, "break_margin: must be in [0, 1), or null, got nan"),
 ])
 def test_config_checks_name_the_key(overrides, message):
     base = dict(mode="restore", floor="fixed", floor_value=5.0)
