@@ -128,6 +128,14 @@ class TrajediGuardConfig:
     floor and is restored for it (small Hanabi: 11 of 12 restores), and a restored member
     relearning just under a floor curve is restored again at every check (the standstill,
     RESULTS.md); at two levels both pause instead, and only a broken member is restored."""
+    dip_weight: Literal["pause", "keep"] = "pause"
+    """'restore' with two levels (`break_margin` set): the TrajeDi weight below the floor.
+    'pause': 0 until a check meets the floor again, then the ramp starts over (the member
+    learns as an alpha-0 member would while it is below the floor). 'keep': the weight goes on
+    as it was; the floor then only decides which snapshots are kept (and the final check), and
+    the break level alone triggers restores. Why 'keep' exists: a member that moves from one
+    code to another crosses a valley of low SP, and 'pause' takes the push away there
+    (RESULTS.md, "Two levels")."""
     check_every: int = 50
     """'restore': learner updates between two greedy evaluations of the member, >= 1. Our
     choice (not tuned): the cost per update is one evaluation / check_every."""
@@ -330,7 +338,7 @@ class RestoreDecision:
     """Updates undone by this check's restore (0 without one)."""
     dip: bool = False
     """Two levels (`break_margin` set): the evaluation fell below the floor but not below the
-    break level, so the weight is paused and nothing is restored."""
+    break level: nothing is restored (and with `dip_weight` 'pause' the weight is paused)."""
 
 
 class RestoreGuard:
@@ -352,9 +360,9 @@ class RestoreGuard:
                  updates lost += u - max(u_good, u_last_restore)   (each update counted once)
 
     With two levels (`break_margin` m set) the case E < F splits at the break level
-    B = F - m |F|: every such check while armed pauses the weight (paused <- True), and
-    B <= E < F is a dip (dips += 1, below <- 0, no restore) unless it is the final check; E < B
-    is the case above.
+    B = F - m |F|: every such check while armed pauses the weight (paused <- True; with
+    `dip_weight` 'keep' the weight is never paused), and B <= E < F is a dip (dips += 1,
+    below <- 0, no restore) unless it is the final check; E < B is the case above.
 
     The TrajeDi weight of update v (`weight_at`) is 0 until the member first meets the floor
     (there is nothing to restore before that) and while it is paused; then, with u0 the update the ramp started at
@@ -386,6 +394,7 @@ class RestoreGuard:
         self.last_floor = math.nan
         self.paused = False  # two levels: the last check fell below the floor, the weight is 0
         self.dips = 0  # two levels: checks below the floor but above the break level
+        self.last_dip = False  # two levels: the last check was a dip (the final check must look)
 
     @property
     def weight(self) -> float:
@@ -426,7 +435,7 @@ class RestoreGuard:
         very weights."""
         if self.last_check != int(num_updates):
             return True
-        return self.armed and (self.below > 0 or self.paused)
+        return self.armed and (self.below > 0 or self.last_dip)
 
     def check(self, estimate: float, num_updates: int, final: bool = False) -> RestoreDecision:
         """Fold in the greedy evaluation `estimate` of the weights after update `num_updates`.
@@ -456,11 +465,12 @@ class RestoreGuard:
             self.below, self.armed, self.good_update, self.paused = 0, True, u, False
         elif margin is not None and self.armed and not final and not x < floor - margin * abs(floor):
             # two levels, a dip: below the gate but above the break level; nothing is undone
-            dip, self.paused, self.below = True, True, 0
+            dip, self.below = True, 0
+            self.paused = self.paused or self.cfg.dip_weight == "pause"
             self.dips += 1
         else:
             self.below += 1
-            if margin is not None and self.armed:
+            if margin is not None and self.armed and self.cfg.dip_weight == "pause":
                 self.paused = True
             if self.armed and (self.below >= self.cfg.patience or final):
                 # updates done since the kept snapshot or, after an earlier restore to it, since
@@ -472,6 +482,7 @@ class RestoreGuard:
                 self.scale *= self.cfg.alpha_cut
                 self.updates_lost += lost
                 self.below, self.paused = 0, False
+        self.last_dip = dip
         return RestoreDecision(keep=met, restore=restore, floor=floor, estimate=x,
                                weight=self.weight_at(u + 1), restores=self.restores,
                                updates_lost=self.updates_lost, lost=lost, dip=dip)
@@ -483,7 +494,7 @@ class RestoreGuard:
                 "good_update": self.good_update, "last_restore": self.last_restore,
                 "ramp_from": self.ramp_from, "last_check": self.last_check, "best": self.best,
                 "last_eval": self.last_eval, "last_floor": self.last_floor,
-                "paused": self.paused, "dips": self.dips}
+                "paused": self.paused, "dips": self.dips, "last_dip": self.last_dip}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `state_dict()`'s output. A state saved before the ramp and the final check
@@ -501,3 +512,5 @@ class RestoreGuard:
         self.last_floor = float(state["last_floor"])
         # a state saved before two levels existed: never paused, no dips
         self.paused, self.dips = bool(state.get("paused", False)), int(state.get("dips", 0))
+        # saved before "last_dip" existed (only 'pause' then): paused with no break counted is a dip
+        self.last_dip = bool(state.get("last_dip", self.paused and self.below == 0))

@@ -272,6 +272,22 @@ def test_two_levels_match_the_hand_worked_table():
     one = RestoreGuard(dataclasses.replace(TWO, break_margin=None), alpha=2.0)
     restored = [row[0] for row in TWO_ROWS if one.check(row[1], row[0]).restore]
     assert restored == [60, 80] and one.dips == 0 and not one.paused
+    # dip_weight 'keep': the same decisions, but the weight never pauses (the ramp is not
+    # restarted by a pass after a dip); a run ending on a dip still restores at the final check
+    keep = RestoreGuard(dataclasses.replace(TWO, dip_weight="keep"), alpha=2.0)
+    after = []  # the weight 5 updates after each check
+    for update, e, keep_, dip, restore, below, _, dips, _, good, _, _ in TWO_ROWS:
+        d = keep.check(e, update)
+        assert (d.keep, d.dip, d.restore, keep.below, keep.dips, keep.good_update) == (
+            keep_, dip, restore, below, dips, good) and not keep.paused, update
+        after.append(keep.weight_at(update + 5))
+    # 30 (a dip): the full weight goes on, 2; 80 (restore, scale 0.5): 1 x 5/10; 90 (a dip):
+    # the ramp from 80 is done, 1; 100 (a pass, scale 1, no new ramp): 2
+    assert after == pytest.approx([0, 1.0, 2, 2, 2, 2, 2, 0.5, 1.0, 2.0], rel=1e-12)
+    k2 = RestoreGuard(dataclasses.replace(TWO, dip_weight="keep"), alpha=2.0)
+    k2.check(5.0, 20)
+    assert k2.weight_at(30) == 2.0 and k2.check(3.0, 30).dip and k2.weight_at(31) == 2.0
+    assert k2.final_due(30) and k2.check(3.0, 30, final=True).restore
     # a state saved before two levels existed resumes unpaused with no dips
     c = RestoreGuard(TWO, alpha=2.0)
     c.load_state_dict({k: v for k, v in g.state_dict().items() if k not in ("paused", "dips")})
@@ -480,6 +496,25 @@ def test_learner_keeps_and_restores_networks_and_optimiser():
     assert lrn.num_updates == 6 and lrn.snapshot().version == 6  # not rewound: a new version
     out = step(6)  # it trains on from the restored state
     assert out["guard_restores"] == 1.0 and out["guard_updates_lost"] == 4.0
+
+
+def test_learner_dip_of_two_levels_pauses_the_weight_and_undoes_nothing():
+    # floor 5, break_margin 0.4 (break level 3): a check at 4 is a dip. The learner trains on
+    # at weight 0 from the same networks (nothing loaded back), and a later check that meets
+    # the floor brings the weight back (no ramp here: at once)
+    snaps = member_snapshots()
+    lrn = restoring_learner(check_every=1, break_margin=0.4)
+    step = lambda k: lrn.update(batch(episodes(400 + k)), batch(episodes(500 + k, kind="xp")), snaps)  # noqa: E731
+    step(0)
+    assert lrn.guard_check(6.0)["alpha_eff"] == 0.5
+    step(1)
+    before = state_of(lrn)
+    g = lrn.guard_check(4.0)
+    assert (g["restored"], g["alpha_eff"], g["guard_dips"]) == (0.0, 0.0, 1.0)
+    assert same_state(before, state_of(lrn))
+    out = step(2)
+    assert out["alpha_eff"] == 0.0 and not same_state(before, state_of(lrn))
+    assert lrn.guard_check(5.5)["alpha_eff"] == 0.5 and step(3)["alpha_eff"] == 0.5
 
 
 def test_restore_guard_state_with_the_good_snapshot_resumes_exactly():
