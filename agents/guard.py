@@ -133,9 +133,10 @@ class TrajediGuardConfig:
     'pause': 0 until a check meets the floor again, then the ramp starts over (the member
     learns as an alpha-0 member would while it is below the floor). 'keep': the weight goes on
     as it was; the floor then only decides which snapshots are kept (and the final check), and
-    the break level alone triggers restores. Why 'keep' exists: a member that moves from one
-    code to another crosses a valley of low SP, and 'pause' takes the push away there
-    (RESULTS.md, "Two levels")."""
+    the break level alone triggers restores. Why 'keep' exists: to test whether the pause stops
+    a member from crossing the valley of low SP between two codes. Measured on the signalling
+    game it does not: with 'keep' the members broke instead (about three times the restores
+    and undone updates of 'pause', and no more diversity; RESULTS.md, "Two levels")."""
     check_every: int = 50
     """'restore': learner updates between two greedy evaluations of the member, >= 1. Our
     choice (not tuned): the cost per update is one evaluation / check_every."""
@@ -394,7 +395,6 @@ class RestoreGuard:
         self.last_floor = math.nan
         self.paused = False  # two levels: the last check fell below the floor, the weight is 0
         self.dips = 0  # two levels: checks below the floor but above the break level
-        self.last_dip = False  # two levels: the last check was a dip (the final check must look)
 
     @property
     def weight(self) -> float:
@@ -435,7 +435,8 @@ class RestoreGuard:
         very weights."""
         if self.last_check != int(num_updates):
             return True
-        return self.armed and (self.below > 0 or self.last_dip)
+        # below the floor (a NaN floor is met) and not restored at that check
+        return self.armed and self.last_eval < self.last_floor and self.last_restore != self.last_check
 
     def check(self, estimate: float, num_updates: int, final: bool = False) -> RestoreDecision:
         """Fold in the greedy evaluation `estimate` of the weights after update `num_updates`.
@@ -466,12 +467,9 @@ class RestoreGuard:
         elif margin is not None and self.armed and not final and not x < floor - margin * abs(floor):
             # two levels, a dip: below the gate but above the break level; nothing is undone
             dip, self.below = True, 0
-            self.paused = self.paused or self.cfg.dip_weight == "pause"
             self.dips += 1
         else:
             self.below += 1
-            if margin is not None and self.armed and self.cfg.dip_weight == "pause":
-                self.paused = True
             if self.armed and (self.below >= self.cfg.patience or final):
                 # updates done since the kept snapshot or, after an earlier restore to it, since
                 # that restore (the ones before were undone and counted then)
@@ -482,7 +480,8 @@ class RestoreGuard:
                 self.scale *= self.cfg.alpha_cut
                 self.updates_lost += lost
                 self.below, self.paused = 0, False
-        self.last_dip = dip
+        if not (met or restore) and self.armed and margin is not None and self.cfg.dip_weight == "pause":
+            self.paused = True  # two levels: below the floor (a dip or a break) pauses the weight
         return RestoreDecision(keep=met, restore=restore, floor=floor, estimate=x,
                                weight=self.weight_at(u + 1), restores=self.restores,
                                updates_lost=self.updates_lost, lost=lost, dip=dip)
@@ -494,7 +493,7 @@ class RestoreGuard:
                 "good_update": self.good_update, "last_restore": self.last_restore,
                 "ramp_from": self.ramp_from, "last_check": self.last_check, "best": self.best,
                 "last_eval": self.last_eval, "last_floor": self.last_floor,
-                "paused": self.paused, "dips": self.dips, "last_dip": self.last_dip}
+                "paused": self.paused, "dips": self.dips}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `state_dict()`'s output. A state saved before the ramp and the final check
@@ -512,5 +511,3 @@ class RestoreGuard:
         self.last_floor = float(state["last_floor"])
         # a state saved before two levels existed: never paused, no dips
         self.paused, self.dips = bool(state.get("paused", False)), int(state.get("dips", 0))
-        # saved before "last_dip" existed (only 'pause' then): paused with no break counted is a dip
-        self.last_dip = bool(state.get("last_dip", self.paused and self.below == 0))
